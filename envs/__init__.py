@@ -1,0 +1,41 @@
+"""Goal-conditioned, reset-free environments and the registry the CLI uses."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from envs.base import EnvSpec, GoalEnv
+
+_REGISTRY: dict[str, Callable[[], GoalEnv]] = {}
+
+
+def register(name: str, factory: Callable[[], GoalEnv]) -> None:
+    _REGISTRY[name] = factory
+
+
+def available_envs() -> list[str]:
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def make_env(name: str) -> GoalEnv:
+    """Build the env registered as ``name``; unknown names get a clear error."""
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}; accepted: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]()
+
+
+def _load_builtin() -> None:
+    if _REGISTRY:
+        return
+    from envs.four_rooms import FourRoomsEnv
+
+    register("four_rooms", FourRoomsEnv)
+    try:  # the MuJoCo benchmarks register themselves when their modules exist
+        from envs import mujoco_envs  # noqa: F401
+    except ImportError:
+        pass
+
+
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "make_env", "register"]

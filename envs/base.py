@@ -1,0 +1,184 @@
+"""The interface every GEAR environment implements.
+
+A GEAR environment is a Gymnasium env that is
+
+* goal-conditioned: observations are dicts with ``observation`` (the full state),
+  ``achieved_goal`` (the part of the state goals are compared against; here always the
+  whole state) and ``desired_goal`` (the goal currently commanded);
+* reset-free: ``reset()`` is called once, at the very start of a run; afterwards the
+  robot stays where it is and only the commanded goal changes (``set_goal``).
+  ``step`` never terminates or truncates; episode boundaries are the learner's business.
+
+Besides the Gymnasium API each env exposes what the learner and the labellers need:
+the two task goals it alternates between, a sampler of the initial-state distribution
+``rho_0`` used for evaluation, a vectorised oracle distance (the synthetic human), a
+success test, and top-down renders of a state and a goal for labelling pages and videos.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Static facts of one environment that the learner needs.
+
+    name: registry name used on the command line (``four_rooms``).
+    state_low / state_high: bounds of each state dimension (also used to normalise
+        network inputs and to discretise the tabular density).
+    n_actions: number of discrete actions.
+    episode_length: steps of one exploration episode (a goal is commanded this long).
+    eval_horizon: steps an evaluation rollout from rho_0 may take (3x episode_length).
+    success_threshold: distance under which a goal counts as reached.
+    stop_threshold: movement over ``stop_window`` steps under which the policy "stopped".
+    density_bins: cells per state dimension for the tabular density.
+    forward_goal / backward_goal: the task goal and the initial state the agent
+        alternates between.
+    """
+
+    name: str
+    state_low: tuple[float, ...]
+    state_high: tuple[float, ...]
+    n_actions: int
+    episode_length: int
+    eval_horizon: int
+    success_threshold: float
+    stop_threshold: float
+    density_bins: tuple[int, ...]
+    forward_goal: tuple[float, ...]
+    backward_goal: tuple[float, ...]
+    action_names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        d = len(self.state_low)
+        for label, value in (
+            ("state_high", self.state_high),
+            ("density_bins", self.density_bins),
+            ("forward_goal", self.forward_goal),
+            ("backward_goal", self.backward_goal),
+        ):
+            if len(value) != d:
+                raise ValueError(f"EnvSpec {self.name!r}: {label} has {len(value)} entries, state has {d}")
+        if self.n_actions < 2:
+            raise ValueError(f"EnvSpec {self.name!r}: n_actions must be >= 2, got {self.n_actions}")
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_low)
+
+    @property
+    def low(self) -> np.ndarray:
+        return np.asarray(self.state_low, dtype=np.float64)
+
+    @property
+    def high(self) -> np.ndarray:
+        return np.asarray(self.state_high, dtype=np.float64)
+
+
+class GoalEnv(gym.Env):
+    """Base class: subclasses implement the physics and the task-specific pieces.
+
+    Subclasses must set ``spec_`` (an :class:`EnvSpec`) and implement
+    ``_set_state``, ``_get_state``, ``_apply_action``, ``sample_rho0``,
+    ``oracle_distance`` and ``render_state``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    spec_: EnvSpec
+
+    def __init__(self, render_mode: str | None = "rgb_array") -> None:
+        super().__init__()
+        s = self.spec_
+        box = spaces.Box(low=s.low, high=s.high, dtype=np.float64)
+        self.observation_space = spaces.Dict(
+            {"observation": box, "achieved_goal": box, "desired_goal": box}
+        )
+        self.action_space = spaces.Discrete(s.n_actions)
+        self.render_mode = render_mode
+        self._goal = np.asarray(s.forward_goal, dtype=np.float64)
+
+    # ---- what subclasses implement -------------------------------------------------
+    def _set_state(self, state: np.ndarray) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _get_state(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _apply_action(self, action: int) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def sample_rho0(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:  # pragma: no cover
+        """States from the initial-state distribution: shape (d,) or (n, d)."""
+        raise NotImplementedError
+
+    def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:  # pragma: no cover
+        """Task distance between states and goals, broadcast over leading axes."""
+        raise NotImplementedError
+
+    def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:  # pragma: no cover
+        """An RGB uint8 (size, size, 3) top-down image of ``state`` (and ``goal``)."""
+        raise NotImplementedError
+
+    # ---- shared behaviour ------------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        return self._get_state().copy()
+
+    @property
+    def goal(self) -> np.ndarray:
+        return self._goal.copy()
+
+    @property
+    def forward_goal(self) -> np.ndarray:
+        return np.asarray(self.spec_.forward_goal, dtype=np.float64)
+
+    @property
+    def backward_goal(self) -> np.ndarray:
+        return np.asarray(self.spec_.backward_goal, dtype=np.float64)
+
+    def set_goal(self, goal: np.ndarray) -> None:
+        goal = np.asarray(goal, dtype=np.float64)
+        if goal.shape != (self.spec_.state_dim,):
+            raise ValueError(f"goal must have shape ({self.spec_.state_dim},), got {goal.shape}")
+        self._goal = goal.copy()
+
+    def is_success(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        return self.oracle_distance(states, goals) < self.spec_.success_threshold
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        s = self._get_state().astype(np.float64)
+        return {"observation": s.copy(), "achieved_goal": s.copy(), "desired_goal": self._goal.copy()}
+
+    def _info(self) -> dict:
+        s = self._get_state()
+        dist = float(self.oracle_distance(s, self._goal))
+        return {"oracle_distance": dist, "is_success": dist < self.spec_.success_threshold}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start a run (once). ``options`` may hold ``state`` (where the robot is, e.g.
+        restored from the last shard, or a rho_0 sample for evaluation) and ``goal``."""
+        super().reset(seed=seed)
+        options = options or {}
+        state = options.get("state")
+        if state is None:
+            state = self.sample_rho0(self.np_random)
+        self._set_state(np.asarray(state, dtype=np.float64))
+        self.set_goal(options.get("goal", self.spec_.forward_goal))
+        return self._obs(), self._info()
+
+    def step(self, action):
+        action = int(action)
+        if not 0 <= action < self.spec_.n_actions:
+            raise ValueError(f"action must be in [0, {self.spec_.n_actions}), got {action}")
+        self._apply_action(action)
+        info = self._info()
+        reward = float(info["is_success"])
+        return self._obs(), reward, False, False, info
+
+    def render(self):
+        return self.render_state(self._get_state(), self._goal)

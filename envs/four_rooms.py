@@ -1,0 +1,132 @@
+"""Four Rooms: a point mass in [-0.6, 0.6]^2 with the GEAR wall layout.
+
+Walls (segments, zero thickness), as in the GEAR code:
+(-0.6,0)-(-0.4,0), (-0.2,0)-(0.25,0), (0,0)-(0.6,0), (0,-0.6)-(0,-0.4),
+(0,-0.2)-(0,0.2), (0,0.4)-(0,0.6). That leaves three doors 0.2 wide: between the two
+left rooms at x in (-0.4,-0.2), and on the vertical wall at y in (-0.4,-0.2) and
+(0.2,0.4). The two right rooms are not connected directly: from the start in the
+bottom-right room (0.4,-0.4) to the task goal in the top-right room (0.25,0.25) the
+robot goes through all four rooms, a path of about 1.5 (30 axis steps of 0.05).
+
+Numbers chosen (documented in the README): step 0.05 per axis (a diagonal move is
+0.05 along each axis), episodes of 50 steps, evaluation horizon 150 steps (3x), so
+the farthest goal is reachable with room to spare. rho_0: the start (0.4,-0.4) plus
+uniform noise of +-0.02 per axis. Success: Euclidean distance < 0.05. A move that
+would cross a wall slides along it (the blocked axis is dropped); a move out of the
+arena is clipped to its edge.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from envs.base import EnvSpec, GoalEnv
+from envs.geometry import (
+    free_corners,
+    pairwise_corner_distances,
+    segments_block,
+    shortest_path_lengths,
+)
+
+WALLS = np.array(
+    [
+        [-0.6, 0.0, -0.4, 0.0],
+        [-0.2, 0.0, 0.25, 0.0],
+        [0.0, 0.0, 0.6, 0.0],
+        [0.0, -0.6, 0.0, -0.4],
+        [0.0, -0.2, 0.0, 0.2],
+        [0.0, 0.4, 0.0, 0.6],
+    ],
+    dtype=np.float64,
+)
+BOUND = 0.6
+STEP = 0.05
+# action 0 is the no-op, then the 8 directions counter-clockwise from east
+ACTION_DELTAS = np.array(
+    [[0, 0], [1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]],
+    dtype=np.float64,
+) * STEP
+ACTION_NAMES = ("noop", "E", "NE", "N", "NW", "W", "SW", "S", "SE")
+
+FOUR_ROOMS_SPEC = EnvSpec(
+    name="four_rooms",
+    state_low=(-BOUND, -BOUND),
+    state_high=(BOUND, BOUND),
+    n_actions=9,
+    episode_length=50,
+    eval_horizon=150,
+    success_threshold=0.05,
+    stop_threshold=0.05,
+    density_bins=(24, 24),
+    forward_goal=(0.25, 0.25),
+    backward_goal=(0.4, -0.4),
+    action_names=ACTION_NAMES,
+)
+RHO0_NOISE = 0.02
+
+
+class FourRoomsEnv(GoalEnv):
+    spec_ = FOUR_ROOMS_SPEC
+
+    def __init__(self, render_mode: str | None = "rgb_array") -> None:
+        super().__init__(render_mode=render_mode)
+        self._pos = self.backward_goal.copy()
+        self._corners = free_corners(WALLS, BOUND)
+        self._corner_dist = pairwise_corner_distances(self._corners, WALLS)
+
+    # ---- state ----------------------------------------------------------------------
+    def _set_state(self, state: np.ndarray) -> None:
+        if state.shape != (2,):
+            raise ValueError(f"Four Rooms state must have shape (2,), got {state.shape}")
+        self._pos = np.clip(state.astype(np.float64), -BOUND, BOUND)
+
+    def _get_state(self) -> np.ndarray:
+        return self._pos
+
+    def _apply_action(self, action: int) -> None:
+        self._pos = move(self._pos, ACTION_DELTAS[action])
+
+    def sample_rho0(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+        shape = (2,) if n is None else (n, 2)
+        return self.backward_goal + rng.uniform(-RHO0_NOISE, RHO0_NOISE, size=shape)
+
+    # ---- the synthetic human ----------------------------------------------------------
+    def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Shortest path length from each state to each goal through the doors."""
+        return shortest_path_lengths(states, goals, WALLS, self._corners, self._corner_dist)
+
+    # ---- rendering ----------------------------------------------------------------------
+    def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
+        return render_top_down(np.asarray(state), None if goal is None else np.asarray(goal), size)
+
+
+def move(pos: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """One step with wall sliding: try the full move, else each axis alone, else stay."""
+    for d in (delta, np.array([delta[0], 0.0]), np.array([0.0, delta[1]])):
+        if not d.any():
+            continue
+        target = np.clip(pos + d, -BOUND, BOUND)
+        if not segments_block(pos[None], target[None], WALLS, touching=True)[0]:
+            return target
+    return pos.copy()
+
+
+def _to_px(xy: np.ndarray, size: int) -> tuple[int, int]:
+    u = (xy[0] + BOUND) / (2 * BOUND) * (size - 1)
+    v = (BOUND - xy[1]) / (2 * BOUND) * (size - 1)
+    return int(round(u)), int(round(v))
+
+
+def render_top_down(state: np.ndarray, goal: np.ndarray | None, size: int = 128) -> np.ndarray:
+    """White floor, black walls, the robot as a blue disc and the goal as a green ring."""
+    img = np.full((size, size, 3), 245, dtype=np.uint8)
+    thick = max(1, size // 64)
+    for x0, y0, x1, y1 in WALLS:
+        cv2.line(img, _to_px(np.array([x0, y0]), size), _to_px(np.array([x1, y1]), size), (20, 20, 20), thick + 1)
+    cv2.rectangle(img, (0, 0), (size - 1, size - 1), (20, 20, 20), thick + 1)
+    radius = max(2, size // 28)
+    if goal is not None:
+        cv2.circle(img, _to_px(goal, size), radius + 2, (30, 170, 30), thick + 1, lineType=cv2.LINE_AA)
+    cv2.circle(img, _to_px(state, size), radius, (40, 60, 220), -1, lineType=cv2.LINE_AA)
+    return img
