@@ -1,0 +1,89 @@
+"""Images of comparison pairs, rendered once and stored as PNG.
+
+An image is addressed by its content: the key is
+``runs/<run_id>/images/<sha1 of (kind, state, goal, size)>.png``, so rendering the same
+state twice writes the same object (idempotent) and a key reveals nothing about the
+answer. Beside each PNG a small JSON sidecar (same name, ``.json``) keeps the state and
+goal it shows; labelling pages never read it, simulated workers use it as their "eyes"
+(see infra.simulated_workers).
+
+The same keys serve the MTurk path (an S3 store: workers get presigned URLs, never
+inlined bytes) and the local labelling page (served by infra.label_web).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from infra.blob_store import BlobStore
+
+IMAGE_SIZE = 128
+_KEY_RE_TAIL = ".png"
+
+
+@dataclass(frozen=True)
+class PairImages:
+    """Store keys of the three images of one comparison."""
+
+    goal: str
+    s_i: str
+    s_j: str
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """PNG bytes of an RGB uint8 image (cv2 writes BGR, so channels are swapped first)."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"an image must be RGB uint8 of shape (h, w, 3), got {image.dtype} {image.shape}")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("cv2.imencode could not encode the image as PNG")
+    return buf.tobytes()
+
+
+def image_key(run_id: str, kind: str, state: np.ndarray, goal: np.ndarray | None, size: int) -> str:
+    h = hashlib.sha1()
+    h.update(kind.encode())
+    h.update(np.asarray(state, dtype=np.float64).tobytes())
+    if goal is not None:
+        h.update(np.asarray(goal, dtype=np.float64).tobytes())
+    h.update(str(int(size)).encode())
+    return f"runs/{run_id}/images/{h.hexdigest()}.png"
+
+
+def sidecar_key(png_key: str) -> str:
+    if not png_key.endswith(_KEY_RE_TAIL):
+        raise ValueError(f"image key {png_key!r} does not end in .png")
+    return png_key[: -len(_KEY_RE_TAIL)] + ".json"
+
+
+def store_image(store: BlobStore, run_id: str, env, state, goal=None, kind: str = "state",
+                size: int = IMAGE_SIZE) -> str:
+    """Render ``state`` (with ``goal`` marked, if given) and store it; returns its key."""
+    state = np.asarray(state, dtype=np.float64)
+    goal_arr = None if goal is None else np.asarray(goal, dtype=np.float64)
+    key = image_key(run_id, kind, state, goal_arr, size)
+    if not store.exists(key):
+        store.put_bytes(sidecar_key(key), json.dumps({
+            "kind": kind, "state": state.tolist(), "goal": None if goal_arr is None else goal_arr.tolist()}).encode())
+        store.put_bytes(key, encode_png(env.render_state(state, goal_arr, size=size)))
+    return key
+
+
+def store_pair_images(store: BlobStore, run_id: str, env, s_i, s_j, goal, size: int = IMAGE_SIZE) -> PairImages:
+    """The goal (the robot drawn at the goal) and both states (goal marked as a ring)."""
+    return PairImages(
+        goal=store_image(store, run_id, env, goal, None, kind="goal", size=size),
+        s_i=store_image(store, run_id, env, s_i, goal, size=size),
+        s_j=store_image(store, run_id, env, s_j, goal, size=size),
+    )
+
+
+def read_sidecar(store: BlobStore, png_key: str) -> dict:
+    """The state and goal an image shows (for simulated workers and debugging)."""
+    return json.loads(store.get_bytes(sidecar_key(png_key)))

@@ -1,0 +1,581 @@
+"""Comparison labels from Amazon Mechanical Turk: launch HIT batches, harvest, pay, account.
+
+``MTurkRequester`` drives the boto3 ``mturk`` client (sandbox by default, production
+only with ``production=True`` and a budget cap):
+
+* ``launch_batch(run, request_id, pairs, rng)`` cuts the pairs into HITs of 8 targets
+  plus 4 control questions (clear-cut pairs by the env's oracle, half of them with the
+  closer state on the left), shuffles the questions and the sides, stores the images on
+  S3 and references them by presigned URL, checks the budget, then creates the HITs.
+  What each HIT holds (question ids, states, control answers) is written to the run's
+  store *before* the HIT is created; a HIT's id is recorded once created, and creation
+  uses ``UniqueRequestToken``, so launching the same request again creates nothing twice.
+* ``harvest(run)`` lists every assignment of every open HIT (all pages), parses the
+  answers (never raising on hostile input), applies the paper's filter, writes the
+  accepted answers as labels (``label_id = "<assignment id>:<question id>"``) *before*
+  approving or rejecting, and records every verdict with its reason. Harvesting twice,
+  or again after a crash half way, stores each answer exactly once and tolerates
+  assignments that are already approved or rejected.
+
+Layout under ``runs/<run_id>/mturk/``::
+
+    batches/<request_id>.json   the HITs a request was cut into (questions, controls)
+    hits/<hit_key>.json         the MTurk HIT id of each created HIT
+    reviews/<hit id>-<n>.json   verdicts: worker, decision, feedback, counts, problems
+    done/<hit id>               a HIT fully reviewed and closed
+    workers.parquet             per-worker statistics, rewritten by each harvest
+
+Costs are derived from those records: committed = reward x assignments x 1.2 for every
+created HIT (MTurk's 20% fee included), spent = the same for approved assignments.
+Credentials never enter this module's objects: boto3 finds them (environment, profile,
+instance role); the config holds only a profile name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import uuid
+from dataclasses import asdict, dataclass, field
+from decimal import Decimal, InvalidOperation
+
+import numpy as np
+import pandas as pd
+
+from infra.label_images import store_pair_images
+from infra.label_sources import HarvestReport
+from infra.mturk_protocol import (SUBMIT_URLS, ParsedAnswers, QuestionView, Review, ReviewRules,
+                                  build_question_html, clean_text, parse_answers, review_assignment,
+                                  wrap_html_question)
+from infra.shards import RunStore
+
+log = logging.getLogger(__name__)
+
+SANDBOX_ENDPOINT = "https://mturk-requester-sandbox.us-east-1.amazonaws.com"
+PRODUCTION_ENDPOINT = "https://mturk-requester.us-east-1.amazonaws.com"
+MASTERS_QUALIFICATION = {"production": "2F1QJWKUDD8XADTFD2Q0G6UTO95ALH", "sandbox": "2ARFPLSP75KLA8M8DH1HTEQVJT3SY6"}
+FEE_RATE = Decimal("0.20")
+
+
+class BudgetExceeded(ValueError):
+    """A batch would take the run past its budget cap (nothing was created)."""
+
+
+@dataclass(frozen=True)
+class MTurkConfig:
+    """How HITs are built, paid and reviewed.
+
+    production: post to the real marketplace (paid); False posts to the sandbox.
+    budget_usd: cap on money committed by this run (rewards + fee); required in production.
+    endpoint_url: override of the requester endpoint (a local server in tests).
+    region: AWS region of the requester API (MTurk lives in us-east-1).
+    aws_profile: boto3 profile to take credentials from (None: the default chain).
+    reward: dollars per assignment, with cents, e.g. "0.50".
+    questions_per_hit / controls_per_hit: 12 and 4 as in the paper (8 targets a HIT).
+    assignments_per_hit: workers that answer each HIT.
+    lifetime_s / assignment_duration_s / auto_approval_delay_s: MTurk's timers (seconds).
+    use_masters: require the Masters qualification (the paper did).
+    qualification_requirements: extra MTurk QualificationRequirement dicts.
+    title / description / keywords: what workers see in the HIT list.
+    rules: the acceptance filter (paper: complete, <= 1 wrong, <= 1 don't know on controls).
+    on_fail: "reject" a failed assignment, or "approve" it and discard its answers.
+    block_after_rejections: block a worker (CreateWorkerBlock) after this many rejected
+        assignments; 0 never blocks.
+    control_margin / control_ratio: a control pair is clear-cut when the oracle distances
+        differ by at least the margin and the nearer is at most ratio x the farther.
+    image_size: pixels of each rendered image; url_expiry_s: presigned URL lifetime.
+    delete_done_hits: DeleteHIT once every assignment of a HIT has been reviewed.
+    """
+
+    production: bool = False
+    budget_usd: float | None = None
+    endpoint_url: str | None = None
+    region: str = "us-east-1"
+    aws_profile: str | None = None
+    reward: str = "0.50"
+    questions_per_hit: int = 12
+    controls_per_hit: int = 4
+    assignments_per_hit: int = 1
+    lifetime_s: int = 3 * 24 * 3600
+    assignment_duration_s: int = 20 * 60
+    auto_approval_delay_s: int = 3 * 24 * 3600
+    use_masters: bool = True
+    qualification_requirements: tuple = ()
+    title: str = "Which robot position is closer to the goal? (12 quick image comparisons)"
+    description: str = "Look at a goal and two robot positions in a maze; pick the one that would reach the goal sooner."
+    keywords: str = "image, comparison, robot, quick"
+    rules: ReviewRules = field(default_factory=ReviewRules)
+    on_fail: str = "reject"
+    block_after_rejections: int = 0
+    control_margin: float = 0.3
+    control_ratio: float = 0.5
+    image_size: int = 128
+    url_expiry_s: int = 7 * 24 * 3600
+    delete_done_hits: bool = False
+
+    def __post_init__(self) -> None:
+        try:
+            reward = Decimal(self.reward)
+        except (InvalidOperation, TypeError):
+            raise ValueError(f"reward {self.reward!r} is not accepted: give dollars with cents, e.g. '0.50'") from None
+        if reward < Decimal("0.01") or reward != reward.quantize(Decimal("0.01")):
+            raise ValueError(f"reward {self.reward!r} is not accepted: at least '0.01', in whole cents")
+        if self.production and (self.budget_usd is None or self.budget_usd <= 0):
+            raise ValueError(f"production=True needs a positive budget_usd cap, got {self.budget_usd!r}")
+        if self.budget_usd is not None and self.budget_usd < 0:
+            raise ValueError(f"budget_usd must be >= 0 or None, got {self.budget_usd}")
+        if not 1 <= self.controls_per_hit < self.questions_per_hit <= 100:
+            raise ValueError(f"need 1 <= controls_per_hit ({self.controls_per_hit}) < questions_per_hit "
+                             f"({self.questions_per_hit}) <= 100")
+        if not 1 <= self.assignments_per_hit <= 1000:
+            raise ValueError(f"assignments_per_hit must be in [1, 1000], got {self.assignments_per_hit}")
+        for name in ("lifetime_s", "assignment_duration_s"):
+            if not 30 <= getattr(self, name) <= 31536000:
+                raise ValueError(f"{name} must be between 30 and 31536000 seconds, got {getattr(self, name)}")
+        if not 0 <= self.auto_approval_delay_s <= 2592000:
+            raise ValueError(f"auto_approval_delay_s must be in [0, 2592000], got {self.auto_approval_delay_s}")
+        if self.on_fail not in ("reject", "approve"):
+            raise ValueError(f"on_fail {self.on_fail!r} is not accepted; accepted: 'reject', 'approve'")
+        if self.block_after_rejections < 0:
+            raise ValueError(f"block_after_rejections must be >= 0, got {self.block_after_rejections}")
+        if self.control_margin <= 0 or not 0 < self.control_ratio < 1:
+            raise ValueError(f"control_margin must be > 0 and control_ratio in (0, 1), got "
+                             f"{self.control_margin}, {self.control_ratio}")
+        for q in self.qualification_requirements:
+            if not isinstance(q, dict) or "QualificationTypeId" not in q or "Comparator" not in q:
+                raise ValueError(f"qualification requirement {q!r} needs QualificationTypeId and Comparator")
+
+    @property
+    def marketplace(self) -> str:
+        return "production" if self.production else "sandbox"
+
+    @property
+    def endpoint(self) -> str:
+        return self.endpoint_url or (PRODUCTION_ENDPOINT if self.production else SANDBOX_ENDPOINT)
+
+    @property
+    def targets_per_hit(self) -> int:
+        return self.questions_per_hit - self.controls_per_hit
+
+    @property
+    def cost_per_hit(self) -> Decimal:
+        return Decimal(self.reward) * self.assignments_per_hit * (1 + FEE_RATE)
+
+    def qualifications(self) -> list[dict]:
+        quals = [dict(q) for q in self.qualification_requirements]
+        if self.use_masters:
+            quals.append({"QualificationTypeId": MASTERS_QUALIFICATION[self.marketplace], "Comparator": "Exists",
+                          "ActionsGuarded": "Accept"})
+        return quals
+
+    def to_params(self) -> dict:
+        """Flat values for MLflow params (no credentials: the config holds none)."""
+        out = {f"mturk.{k}": v for k, v in asdict(self).items() if k not in ("rules", "qualification_requirements")}
+        out.update({f"mturk.rules.{k}": v for k, v in asdict(self.rules).items()})
+        return out
+
+
+def make_boto_client(config: MTurkConfig):
+    """A boto3 mturk client for the configured endpoint; credentials from boto3's chain."""
+    import boto3
+
+    session = boto3.session.Session(profile_name=config.aws_profile) if config.aws_profile else boto3.session.Session()
+    return session.client("mturk", region_name=config.region, endpoint_url=config.endpoint)
+
+
+def make_control_pairs(env, pool: np.ndarray, n: int, margin: float, ratio: float,
+                       rng: np.random.Generator) -> list[dict]:
+    """``n`` clear-cut comparisons by the oracle; half put the nearer state on the left."""
+    spec = env.spec_
+    uniform = rng.uniform(spec.low, spec.high, size=(max(64, 8 * n), spec.state_dim))
+    states = np.concatenate([pool, uniform]) if len(pool) else uniform
+    chosen: list[tuple] = []
+    for _ in range(20):
+        m = 64 * n
+        a, b, g = (states[rng.integers(0, len(states), m)] for _ in range(3))
+        da, db = env.oracle_distance(a, g), env.oracle_distance(b, g)
+        near, far = np.minimum(da, db), np.maximum(da, db)
+        clear = np.flatnonzero((far - near >= margin) & (near <= ratio * far))
+        for k in clear[: n - len(chosen)]:
+            nearer, farther = (a[k], b[k]) if da[k] < db[k] else (b[k], a[k])
+            chosen.append((nearer, farther, g[k]))
+        if len(chosen) == n:
+            break
+    if len(chosen) < n:
+        raise RuntimeError(f"found only {len(chosen)} of {n} clear-cut control pairs; lower control_margin "
+                           f"({margin}) or raise control_ratio ({ratio})")
+    out = []
+    for k, (nearer, farther, goal) in enumerate(chosen):
+        left_nearer = k < (n + 1) // 2
+        left, right = (nearer, farther) if left_nearer else (farther, nearer)
+        out.append({"kind": "control", "left_state": left.tolist(), "right_state": right.tolist(),
+                    "goal": goal.tolist(), "expected": "left" if left_nearer else "right"})
+    return out
+
+
+def _unit(config: MTurkConfig) -> Decimal:
+    return Decimal(config.reward) * (1 + FEE_RATE)
+
+
+class MTurkRequester:
+    """Launches and harvests HIT batches for runs; see the module docstring."""
+
+    def __init__(self, client, env, config: MTurkConfig, image_store) -> None:
+        if not hasattr(image_store, "presigned_url"):
+            raise ValueError("MTurk images must be hosted where workers can fetch them: pass an S3BlobStore "
+                             f"(it makes presigned URLs), got {type(image_store).__name__}")
+        self.client = client
+        self.env = env
+        self.config = config
+        self.image_store = image_store
+
+    # ---- storage helpers ----
+    @staticmethod
+    def _key(run: RunStore, *parts: str) -> str:
+        return "/".join((run.base, "mturk") + parts)
+
+    def _read_json_dir(self, run: RunStore, sub: str) -> list[dict]:
+        return [json.loads(run.store.get_bytes(k)) for k in run.store.list(self._key(run, sub) + "/")
+                if k.endswith(".json")]
+
+    def created_hits(self, run: RunStore) -> list[dict]:
+        return self._read_json_dir(run, "hits")
+
+    def read_reviews(self, run: RunStore) -> pd.DataFrame:
+        rows = [r for chunk in self._read_json_dir(run, "reviews") for r in chunk["reviews"]]
+        return pd.DataFrame(rows).drop_duplicates("assignment_id", keep="first") if rows else pd.DataFrame(
+            columns=["assignment_id", "hit_id", "worker_id", "decision", "feedback"])
+
+    def costs(self, run: RunStore) -> dict:
+        """Committed (created HITs) and spent (approved assignments), in dollars."""
+        committed = Decimal(0)
+        for h in self.created_hits(run):
+            committed += Decimal(h["reward"]) * h["max_assignments"] * (1 + FEE_RATE)
+        reviews = self.read_reviews(run)
+        approved = reviews[reviews["decision"].isin(["accept", "approve_discard"])] if len(reviews) else reviews
+        spent = sum((Decimal(r) * (1 + FEE_RATE) for r in approved.get("reward", [])), Decimal(0))
+        return {"committed_usd": float(committed), "spent_usd": float(spent)}
+
+    # ---- launch ----
+    def launch_batch(self, run: RunStore, request_id: str, pairs: pd.DataFrame, rng: np.random.Generator) -> list[str]:
+        """Create the HITs for ``pairs`` (idempotent per request id); returns their HIT ids."""
+        batch_key = self._key(run, "batches", f"{request_id}.json")
+        if run.store.exists(batch_key):
+            batch = json.loads(run.store.get_bytes(batch_key))
+        else:
+            batch = self._plan_batch(run, request_id, pairs, rng)
+        existing = {h["hit_key"]: h for h in self.created_hits(run)}
+        missing = [h for h in batch["hits"] if h["hit_key"] not in existing]
+        self._check_budget(run, len(missing))
+        if not run.store.exists(batch_key):
+            run.store.put_bytes(batch_key, json.dumps(batch).encode())
+        for hit in missing:
+            existing[hit["hit_key"]] = self._create_hit(run, hit)
+        return [existing[h["hit_key"]]["hit_id"] for h in batch["hits"]]
+
+    def _check_budget(self, run: RunStore, n_hits: int) -> None:
+        if n_hits == 0:
+            return
+        need = self.config.cost_per_hit * n_hits
+        if self.config.budget_usd is not None:
+            committed = Decimal(str(self.costs(run)["committed_usd"]))
+            cap = Decimal(str(self.config.budget_usd))
+            if committed + need > cap:
+                raise BudgetExceeded(f"{n_hits} HITs cost ${need:.2f} (reward {self.config.reward} x "
+                                     f"{self.config.assignments_per_hit} assignments + 20% fee); with ${committed:.2f} "
+                                     f"committed already that passes the budget cap of ${cap:.2f}")
+        balance = Decimal(self.client.get_account_balance()["AvailableBalance"])
+        if balance < need:
+            raise BudgetExceeded(f"{n_hits} HITs cost ${need:.2f} but the MTurk account ({self.config.marketplace}) "
+                                 f"holds ${balance:.2f}")
+
+    def _plan_batch(self, run: RunStore, request_id: str, pairs: pd.DataFrame, rng: np.random.Generator) -> dict:
+        cfg = self.config
+        n_t = cfg.targets_per_hit
+        pool = np.concatenate([np.stack(pairs[c].map(np.asarray).to_list()) for c in ("s_i", "s_j", "goal")]) \
+            if len(pairs) else np.zeros((0, self.env.spec_.state_dim))
+        hits = []
+        for k, start in enumerate(range(0, len(pairs), n_t)):
+            chunk = pairs.iloc[start:start + n_t]
+            questions = make_control_pairs(self.env, pool, cfg.controls_per_hit, cfg.control_margin,
+                                           cfg.control_ratio, rng)
+            for row in chunk.itertuples(index=False):
+                left = "i" if rng.random() < 0.5 else "j"
+                s_i, s_j = list(map(float, row.s_i)), list(map(float, row.s_j))
+                questions.append({"kind": "target", "pair_id": str(row.pair_id), "s_i": s_i, "s_j": s_j,
+                                  "goal": list(map(float, row.goal)), "left": left,
+                                  "left_state": s_i if left == "i" else s_j,
+                                  "right_state": s_j if left == "i" else s_i})
+            order = rng.permutation(len(questions))
+            questions = [dict(questions[o], qid=f"q{n:02d}") for n, o in enumerate(order)]
+            hit_key = hashlib.sha1(f"{run.run_id}/{request_id}/{k}".encode()).hexdigest()[:32]
+            hits.append({"hit_key": hit_key, "request_id": request_id, "index": k, "questions": questions})
+        return {"request_id": request_id, "run_id": run.run_id, "hits": hits}
+
+    def _create_hit(self, run: RunStore, hit: dict) -> dict:
+        cfg = self.config
+        views = []
+        for q in hit["questions"]:
+            left, right = (q["left_state"], q["right_state"])
+            imgs = store_pair_images(self.image_store, run.run_id, self.env, left, right, q["goal"], cfg.image_size)
+            url = lambda key: self.image_store.presigned_url(key, expires_s=cfg.url_expiry_s)  # noqa: E731
+            views.append(QuestionView(q["qid"], url(imgs.goal), url(imgs.s_i), url(imgs.s_j)))
+        question = wrap_html_question(build_question_html(views, cfg.title, submit_url=SUBMIT_URLS[cfg.marketplace]))
+        params = dict(MaxAssignments=cfg.assignments_per_hit, AutoApprovalDelayInSeconds=cfg.auto_approval_delay_s,
+                      LifetimeInSeconds=cfg.lifetime_s, AssignmentDurationInSeconds=cfg.assignment_duration_s,
+                      Reward=cfg.reward, Title=cfg.title, Keywords=cfg.keywords, Description=cfg.description,
+                      Question=question, RequesterAnnotation=hit["hit_key"], UniqueRequestToken=hit["hit_key"],
+                      QualificationRequirements=cfg.qualifications())
+        try:
+            hit_id = self.client.create_hit(**params)["HIT"]["HITId"]
+        except self.client.exceptions.RequestError as exc:
+            hit_id = self._find_hit(hit["hit_key"])
+            if hit_id is None:
+                raise
+            log.info("HIT %s existed already (created before a crash); recorded it", hit_id)
+        record = {"hit_key": hit["hit_key"], "hit_id": hit_id, "request_id": hit["request_id"],
+                  "reward": cfg.reward, "max_assignments": cfg.assignments_per_hit}
+        run.store.put_bytes(self._key(run, "hits", f"{hit['hit_key']}.json"), json.dumps(record).encode())
+        log.info("created HIT %s (%d questions) for request %s", hit_id, len(hit["questions"]), hit["request_id"])
+        return record
+
+    def _find_hit(self, hit_key: str) -> str | None:
+        token = None
+        while True:
+            resp = self.client.list_hits(MaxResults=100, **({"NextToken": token} if token else {}))
+            for h in resp.get("HITs", []):
+                if h.get("RequesterAnnotation") == hit_key:
+                    return h["HITId"]
+            token = resp.get("NextToken")
+            if not token:
+                return None
+
+    # ---- harvest ----
+    def harvest(self, run: RunStore) -> HarvestReport:
+        """Bring in what has arrived; see the module docstring. Never blocks on workers."""
+        report = HarvestReport(source="mturk")
+        batches = {b["request_id"]: b for b in self._read_json_dir(run, "batches")}
+        manifests = {h["hit_key"]: h for b in batches.values() for h in b["hits"]}
+        reviews = self.read_reviews(run)
+        known = {r["assignment_id"]: r for r in reviews.to_dict("records")} if len(reviews) else {}
+        done = {k.rsplit("/", 1)[1] for k in run.store.list(self._key(run, "done") + "/")}
+        for record in self.created_hits(run):
+            if record["hit_id"] in done:
+                continue
+            manifest = manifests.get(record["hit_key"])
+            if manifest is None:
+                report.notes.append(f"HIT {record['hit_id']}: no batch manifest found; skipped")
+                continue
+            self._harvest_hit(run, record, manifest, known, report)
+        self._block_repeat_offenders(run, report)
+        self.write_worker_stats(run)
+        report.spent_usd = self.costs(run)["spent_usd"]
+        return report
+
+    def _list_assignments(self, hit_id: str) -> list[dict]:
+        out, seen, token = [], set(), None
+        while True:
+            resp = self.client.list_assignments_for_hit(HITId=hit_id, MaxResults=100,
+                                                         **({"NextToken": token} if token else {}))
+            for a in resp.get("Assignments", []):
+                if a.get("AssignmentId") not in seen:  # a page boundary may repeat an item
+                    seen.add(a.get("AssignmentId"))
+                    out.append(a)
+            token = resp.get("NextToken")
+            if not token:
+                return out
+
+    def _harvest_hit(self, run: RunStore, record: dict, manifest: dict, known: dict, report: HarvestReport) -> None:
+        from botocore.exceptions import BotoCoreError, ClientError
+
+        hit_id = record["hit_id"]
+        try:
+            hit = self.client.get_hit(HITId=hit_id)["HIT"]
+            assignments = self._list_assignments(hit_id)
+        except (ClientError, BotoCoreError) as exc:
+            report.notes.append(f"HIT {hit_id}: could not be listed ({clean_text(exc, 200)}); will retry next harvest")
+            return
+        questions = manifest["questions"]
+        qids = {q["qid"] for q in questions}
+        counted = {(r["hit_id"], r["worker_id"]) for r in known.values()}
+        fresh_reviews, labels = [], []
+        for a in sorted(assignments, key=lambda a: (a.get("SubmitTime") or 0, a.get("AssignmentId", ""))):
+            aid = a.get("AssignmentId", "")
+            if aid in known:
+                continue
+            parsed = parse_answers(a.get("Answer"), qids)
+            review = review_assignment(parsed, questions, self.config.rules)
+            decision = self._decide(review, a, (hit_id, a.get("WorkerId")) in counted)
+            problems = list(parsed.problems) + _timing_problems(a, hit)
+            counted.add((hit_id, a.get("WorkerId")))
+            if decision == "accept":
+                labels.extend(self._labels(run, manifest, a, parsed))
+            feedback = review.feedback if decision != "duplicate" else (
+                "This HIT was already submitted by you in another assignment; only the first submission counts.")
+            fresh_reviews.append({
+                "assignment_id": aid, "hit_id": hit_id, "worker_id": clean_text(a.get("WorkerId", ""), 64),
+                "decision": decision, "feedback": feedback, "reason": parsed.reason or "",
+                "problems": problems, "comment": parsed.free_text.get("comment", ""), "answered": review.answered,
+                "missing": review.missing, "control_correct": review.control_correct,
+                "control_wrong": review.control_wrong, "control_unknown": review.control_unknown,
+                "control_total": sum(q["kind"] == "control" for q in questions), "reward": record["reward"],
+                "status_seen": a.get("AssignmentStatus", ""),
+            })
+        if labels:  # labels first: an approval is never made for an answer not yet stored
+            run.write_labels(f"mturk-{hit_id}-{uuid.uuid4().hex[:8]}", pd.DataFrame(labels))
+            report.new_labels += len(labels)
+        if fresh_reviews:
+            run.store.put_bytes(self._key(run, "reviews", f"{hit_id}-{uuid.uuid4().hex[:8]}.json"),
+                                json.dumps({"reviews": fresh_reviews}).encode())
+            for r in fresh_reviews:
+                known[r["assignment_id"]] = r
+                if r["problems"] or r["reason"]:
+                    report.notes.append(f"assignment {r['assignment_id']}: {r['reason'] or ''} {r['problems']}".strip())
+        all_settled = True
+        for a in assignments:
+            r = known[a.get("AssignmentId", "")]
+            if a.get("AssignmentStatus") == "Submitted":
+                all_settled &= self._act(r)
+            if r["decision"] == "accept":
+                report.annotators.add(r["worker_id"])
+        report.accepted_assignments += sum(r["decision"] == "accept" for r in fresh_reviews)
+        report.rejected_assignments += sum(r["decision"] in ("reject", "duplicate") for r in fresh_reviews)
+        if all_settled and hit.get("HITStatus") == "Reviewable":
+            if self.config.delete_done_hits:
+                try:
+                    self.client.delete_hit(HITId=hit_id)
+                except ClientError as exc:
+                    report.notes.append(f"HIT {hit_id}: DeleteHIT failed ({clean_text(exc, 200)})")
+            run.store.put_bytes(self._key(run, "done", hit_id), b"")
+
+    def _decide(self, review: Review, assignment: dict, duplicate: bool) -> str:
+        if duplicate:
+            return "duplicate"
+        if review.accept:
+            return "accept"
+        if assignment.get("AssignmentStatus") == "Approved" or self.config.on_fail == "approve":
+            return "approve_discard"
+        return "reject"
+
+    def _labels(self, run: RunStore, manifest: dict, assignment: dict, parsed: ParsedAnswers) -> list[dict]:
+        submitted = assignment.get("SubmitTime")
+        created = pd.Timestamp(submitted).tz_convert("UTC") if submitted is not None else pd.Timestamp.now(tz="UTC")
+        out = []
+        for q in manifest["questions"]:
+            if q["kind"] != "target":
+                continue
+            given = parsed.answers[q["qid"]]
+            other = "j" if q["left"] == "i" else "i"
+            answer = {"left": q["left"], "right": other, "unknown": "unknown"}[given]
+            out.append({"label_id": f"{assignment['AssignmentId']}:{q['qid']}", "run_id": run.run_id,
+                        "request_id": manifest["request_id"], "pair_id": q["pair_id"], "s_i": q["s_i"],
+                        "s_j": q["s_j"], "goal": q["goal"], "answer": answer, "source": "mturk",
+                        "annotator": clean_text(assignment.get("WorkerId", ""), 64), "hit_id": assignment["HITId"],
+                        "assignment_id": assignment["AssignmentId"], "created_at": created})
+        return out
+
+    def _act(self, review: dict) -> bool:
+        """Approve or reject a Submitted assignment; tolerant of one already settled."""
+        from botocore.exceptions import BotoCoreError, ClientError
+
+        aid = review["assignment_id"]
+        approve = review["decision"] in ("accept", "approve_discard")
+        try:
+            if approve:
+                self.client.approve_assignment(AssignmentId=aid, RequesterFeedback=review["feedback"][:1024])
+            else:
+                self.client.reject_assignment(AssignmentId=aid, RequesterFeedback=review["feedback"][:1024])
+            return True
+        except ClientError as exc:
+            try:
+                status = self.client.get_assignment(AssignmentId=aid)["Assignment"]["AssignmentStatus"]
+            except (ClientError, BotoCoreError):
+                status = "unknown"
+            if status in ("Approved", "Rejected"):
+                return True
+            log.warning("assignment %s: %s failed (%s); will retry next harvest", aid,
+                        "approve" if approve else "reject", clean_text(exc, 200))
+            return False
+        except BotoCoreError as exc:
+            log.warning("assignment %s: API unreachable (%s); will retry next harvest", aid, type(exc).__name__)
+            return False
+
+    # ---- workers ----
+    def worker_stats(self, run: RunStore) -> pd.DataFrame:
+        r = self.read_reviews(run)
+        cols = ["worker_id", "assignments", "accepted", "rejected", "answers", "control_answers", "control_correct",
+                "control_accuracy"]
+        if r.empty:
+            return pd.DataFrame(columns=cols)
+        g = r.assign(acc=r["decision"].eq("accept"), rej=r["decision"].isin(["reject", "duplicate"])).groupby("worker_id")
+        out = pd.DataFrame({"assignments": g.size(), "accepted": g["acc"].sum(), "rejected": g["rej"].sum(),
+                            "answers": g["answered"].sum(), "control_answers": g["control_total"].sum(),
+                            "control_correct": g["control_correct"].sum()}).reset_index()
+        out["control_accuracy"] = out["control_correct"] / out["control_answers"].clip(lower=1)
+        return out[cols]
+
+    def write_worker_stats(self, run: RunStore) -> None:
+        from infra.shards import df_to_parquet_bytes
+
+        run.store.put_bytes(self._key(run, "workers.parquet"), df_to_parquet_bytes(self.worker_stats(run)))
+
+    def _block_repeat_offenders(self, run: RunStore, report: HarvestReport) -> None:
+        n = self.config.block_after_rejections
+        if n <= 0:
+            return
+        stats = self.worker_stats(run)
+        offenders = stats[stats["rejected"] >= n]["worker_id"].tolist()
+        if not offenders:
+            return
+        blocked, token = set(), None
+        while True:
+            resp = self.client.list_worker_blocks(MaxResults=100, **({"NextToken": token} if token else {}))
+            blocked |= {b["WorkerId"] for b in resp.get("WorkerBlocks", [])}
+            token = resp.get("NextToken")
+            if not token:
+                break
+        for worker in offenders:
+            if worker not in blocked:
+                self.client.create_worker_block(
+                    WorkerId=worker, Reason=f"{n} or more of your submissions failed the quality check questions.")
+                report.notes.append(f"worker {worker} blocked after repeated rejections")
+
+
+def _timing_problems(assignment: dict, hit: dict) -> list[str]:
+    submit, expiry = assignment.get("SubmitTime"), hit.get("Expiration")
+    if submit is not None and expiry is not None and submit > expiry:
+        return ["submitted after the HIT had expired"]
+    return []
+
+
+class MTurkLabelSource:
+    """The LabelSource for MTurk: ``request`` launches a batch, ``harvest`` harvests."""
+
+    name = "mturk"
+
+    def __init__(self, requester: MTurkRequester, rng: np.random.Generator) -> None:
+        self.requester = requester
+        self.rng = rng
+
+    def request(self, run: RunStore, request_id: str, pairs: pd.DataFrame) -> None:
+        if len(pairs):
+            self.requester.launch_batch(run, request_id, pairs, self.rng)
+
+    def harvest(self, run: RunStore) -> HarvestReport:
+        return self.requester.harvest(run)
+
+
+def make_mturk_source(run_store: RunStore, env, config: MTurkConfig, endpoint_url: str | None = None,
+                      s3_store=None, client=None, rng: np.random.Generator | None = None,
+                      seed: int = 0) -> MTurkLabelSource:
+    """An MTurkLabelSource for a run. Images go to ``s3_store`` (or the run's own store when
+    that is S3); ``endpoint_url`` overrides the config's endpoint; ``client`` a ready client;
+    ``rng`` (or a Generator seeded with ``seed``) draws control pairs, sides and order."""
+    if endpoint_url is not None:
+        from dataclasses import replace
+
+        config = replace(config, endpoint_url=endpoint_url)
+    image_store = s3_store if s3_store is not None else run_store.store
+    requester = MTurkRequester(client or make_boto_client(config), env, config, image_store)
+    return MTurkLabelSource(requester, rng if rng is not None else np.random.default_rng(seed))
