@@ -1,0 +1,219 @@
+"""LoCoBot navigation: a differential-drive robot in a furnished room (MuJoCo).
+
+State (float64, 3): ``(x, y, theta)`` with x in [-3, 3], y in [-2, 2] metres and
+``theta = yaw / pi`` in (-1, 1] (the GEAR code's "yaw / 180" with yaw in degrees),
+so the task goal ``(-2.25, 1.25, 0.5)`` faces +y.
+
+Actions: 0 rotate clockwise 30 deg, 1 rotate counter-clockwise 30 deg, 2 forward 0.25 m,
+3 no-op. The robot is a cylinder of radius 0.18 on slide-x, slide-y and hinge-yaw joints
+moved kinematically: a forward move is swept in 2 cm sub-moves, each checked for
+contacts with the furniture and walls by MuJoCo's collision detection; at the first
+contact the position is bisected down to 1 mm, so the robot stops just short of
+contact (within 1 mm) and never enters furniture. A free forward move goes exactly
+0.25 m along the heading. Rotations never collide (the footprint is a disc). No
+dynamics are integrated during ``step``: the state is exactly the pose, which makes
+``_set_state`` exact and ``step`` a function of the state alone.
+
+Oracle distance: the shortest collision-free path of the robot centre from state to
+goal in (x, y) (heading ignored, as the success test is on position only): the exact
+Euclidean distance where the straight segment clears every obstacle grown by the robot
+radius, else a Dijkstra field on a 0.05 m grid (cached per goal cell). Success within
+0.25 m.
+
+rho_0: the start (2, -1, 0) plus uniform noise of +-0.05 m in x, y and +-1/12
+(15 deg) in theta, so that headings stay off the density's bin edges.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from envs import mujoco_render  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
+
+import mujoco
+import numpy as np
+
+from envs.base import EnvSpec, GoalEnv
+from envs.mujoco_render import SceneRenderer
+from envs.occupancy import GeodesicDistance, OccupancyGrid, inflate_boxes
+
+XML_PATH = Path(__file__).with_name("locobot.xml")
+ARENA_LOW = (-3.0, -2.0)
+ARENA_HIGH = (3.0, 2.0)
+ROBOT_RADIUS = 0.18
+FORWARD_STEP = 0.25
+TURN_STEP = 1.0 / 6.0  # 30 degrees in units of pi
+SWEEP_STEP = 0.02
+CONTACT_TOLERANCE = 1e-3
+GRID_RESOLUTION = 0.05
+MARKER_Z = 0.705  # top face of the two markers
+MARKER_OFFSET = 0.1  # red marker this far ahead of the centre, blue this far behind
+RHO0_NOISE = (0.05, 0.05, 1.0 / 12.0)
+
+ACTION_NAMES = ("rotate_cw", "rotate_ccw", "forward", "noop")
+ROTATE_CW, ROTATE_CCW, FORWARD, NOOP = range(4)
+
+LOCOBOT_SPEC = EnvSpec(
+    name="locobot",
+    state_low=(ARENA_LOW[0], ARENA_LOW[1], -1.0),
+    state_high=(ARENA_HIGH[0], ARENA_HIGH[1], 1.0),
+    n_actions=4,
+    episode_length=40,
+    eval_horizon=120,
+    success_threshold=0.25,
+    stop_threshold=0.25,
+    density_bins=(30, 20, 12),
+    forward_goal=(-2.25, 1.25, 0.5),
+    backward_goal=(2.0, -1.0, 0.0),
+    action_names=ACTION_NAMES,
+)
+
+
+def wrap_theta(theta: np.ndarray | float) -> np.ndarray:
+    """Heading in units of pi wrapped to (-1, 1]."""
+    return -np.mod(1.0 - np.asarray(theta, dtype=np.float64), 2.0) + 1.0
+
+
+def obstacle_boxes(model: mujoco.MjModel) -> np.ndarray:
+    """Footprints (cx, cy, hx, hy) of the geoms named ``furn_*`` and ``wall_*``."""
+    rows = []
+    for g in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if name.startswith(("furn_", "wall_")):
+            if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX:
+                raise ValueError(f"obstacle {name} must be a box")
+            rows.append([*model.geom_pos[g][:2], *model.geom_size[g][:2]])
+    return np.asarray(rows, dtype=np.float64)
+
+
+class LocobotEnv(GoalEnv):
+    spec_ = LOCOBOT_SPEC
+
+    def __init__(self, render_mode: str | None = "rgb_array") -> None:
+        super().__init__(render_mode=render_mode)
+        self.model = mujoco.MjModel.from_xml_path(str(XML_PATH))
+        self.data = mujoco.MjData(self.model)
+        self._robot_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "robot_base")
+        self._ghost = self.model.body("ghost").mocapid[0]
+        self.boxes = obstacle_boxes(self.model)
+        inflated = inflate_boxes(self.boxes, ROBOT_RADIUS)
+        # cells are free when the robot fits, with a hair of slack so that a robot
+        # stopped 1 mm short of contact still sits in a free cell
+        grid = OccupancyGrid.from_boxes(ARENA_LOW, ARENA_HIGH, GRID_RESOLUTION,
+                                        inflate_boxes(self.boxes, ROBOT_RADIUS - 0.01))
+        self.grid = grid
+        self.geodesic = GeodesicDistance(grid, inflated)
+        self._renderer: SceneRenderer | None = None
+        self._set_state(self.backward_goal)
+
+    # ---- physics accessors ----------------------------------------------------------
+    def _pose_collides(self, x: float, y: float) -> bool:
+        self.data.qpos[0] = x
+        self.data.qpos[1] = y
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_collision(self.model, self.data)
+        return self.data.ncon > 0
+
+    def collides(self, state: np.ndarray) -> bool:
+        """Whether the robot at ``state`` touches furniture or a wall (state restored)."""
+        saved = self.data.qpos.copy()
+        hit = self._pose_collides(float(state[0]), float(state[1]))
+        self.data.qpos[:] = saved
+        mujoco.mj_kinematics(self.model, self.data)
+        return hit
+
+    # ---- state ----------------------------------------------------------------------
+    def _set_state(self, state: np.ndarray) -> None:
+        if state.shape != (3,):
+            raise ValueError(f"LoCoBot state must have shape (3,) (x, y, theta), got {state.shape}")
+        x = float(np.clip(state[0], ARENA_LOW[0], ARENA_HIGH[0]))
+        y = float(np.clip(state[1], ARENA_LOW[1], ARENA_HIGH[1]))
+        theta = float(wrap_theta(state[2]))
+        self._state = np.array([x, y, theta])
+        self.data.qpos[:] = [x, y, np.pi * theta]
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    def _get_state(self) -> np.ndarray:
+        return self._state
+
+    def _apply_action(self, action: int) -> None:
+        x, y, theta = self._state
+        if action == ROTATE_CW:
+            theta = float(wrap_theta(theta - TURN_STEP))
+        elif action == ROTATE_CCW:
+            theta = float(wrap_theta(theta + TURN_STEP))
+        elif action == FORWARD:
+            x, y = self._sweep_forward(x, y, theta)
+        self._state = np.array([x, y, theta])
+        self.data.qpos[:] = [x, y, np.pi * theta]
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def _sweep_forward(self, x: float, y: float, theta: float) -> tuple[float, float]:
+        """Move up to FORWARD_STEP along the heading; stop just short of a contact."""
+        c, s = np.cos(np.pi * theta), np.sin(np.pi * theta)
+        n_sub = int(np.ceil(FORWARD_STEP / SWEEP_STEP))
+        free_t = 0.0
+        for k in range(1, n_sub + 1):
+            t = FORWARD_STEP * k / n_sub
+            if self._pose_collides(x + c * t, y + s * t):
+                lo, hi = free_t, t
+                while hi - lo > CONTACT_TOLERANCE:
+                    mid = 0.5 * (lo + hi)
+                    if self._pose_collides(x + c * mid, y + s * mid):
+                        hi = mid
+                    else:
+                        lo = mid
+                free_t = lo
+                break
+            free_t = t
+        if free_t == FORWARD_STEP:
+            return x + c * FORWARD_STEP, y + s * FORWARD_STEP
+        return x + c * free_t, y + s * free_t
+
+    def sample_rho0(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+        shape = (3,) if n is None else (n, 3)
+        noise = rng.uniform(-1.0, 1.0, size=shape) * np.asarray(RHO0_NOISE)
+        out = self.backward_goal + noise
+        out[..., 2] = wrap_theta(out[..., 2])
+        return out
+
+    def sample_free_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """Uniform collision-free poses (x, y on free grid cells, any heading)."""
+        free = np.argwhere(self.grid.free)
+        cells = free[rng.integers(len(free), size=n)]
+        xy = self.grid.cell_centre(cells)
+        theta = rng.uniform(-1.0, 1.0, size=n)
+        return np.column_stack([xy, wrap_theta(theta)])
+
+    # ---- the synthetic human ----------------------------------------------------------
+    def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Shortest collision-free path length in (x, y) from states to goals (broadcast)."""
+        states = np.asarray(states, dtype=np.float64)
+        goals = np.asarray(goals, dtype=np.float64)
+        return self.geodesic(states[..., :2], goals[..., :2])
+
+    # ---- rendering ----------------------------------------------------------------------
+    def _scene_renderer(self) -> SceneRenderer:
+        if self._renderer is None:
+            self._renderer = SceneRenderer(self.model)
+        return self._renderer
+
+    def render_camera(self, state: np.ndarray, goal: np.ndarray | None, camera: str,
+                      width: int, height: int) -> np.ndarray:
+        """The scene at ``state`` (goal as a translucent green ghost) from ``camera``."""
+        saved = self._state.copy()
+        self._set_state(np.asarray(state, dtype=np.float64))
+        if goal is None:
+            self.data.mocap_pos[self._ghost] = [0.0, 0.0, -5.0]
+        else:
+            yaw = np.pi * float(goal[2])
+            self.data.mocap_pos[self._ghost] = [goal[0], goal[1], 0.0]
+            self.data.mocap_quat[self._ghost] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        mujoco.mj_kinematics(self.model, self.data)
+        img = self._scene_renderer().render(self.data, camera, width, height)
+        self._set_state(saved)
+        return img
+
+    def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
+        return self.render_camera(state, goal, "top", size, size)

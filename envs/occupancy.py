@@ -1,0 +1,235 @@
+"""Shortest-path distances on a 2-D occupancy grid around axis-aligned box obstacles.
+
+Used as the synthetic human of the LoCoBot env: the distance from a state to a goal is
+the length of the shortest collision-free path of the robot's centre, i.e. a path in
+configuration space where every obstacle is inflated by the robot radius.
+
+* :class:`OccupancyGrid` rasterises the inflated boxes on a regular grid (0.05 m cells).
+* :func:`distance_field` computes the geodesic distance from one cell to every cell
+  (Dijkstra on the 8-connected grid, step costs ``res`` and ``sqrt(2) * res``), by
+  vectorised Bellman-Ford sweeps that converge to the same fixed point as Dijkstra.
+* :class:`GeodesicDistance` answers batched queries: where the straight segment between
+  two points is free (line of sight) the distance is the exact Euclidean one; otherwise
+  it is looked up in the goal's distance field. Fields are cached by grid cell, and a
+  batch is evaluated from whichever side (states or goals) has fewer distinct cells,
+  since the grid distance is symmetric.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SQRT2 = float(np.sqrt(2.0))
+# (di, dj, cost in cells) for the 8 neighbours
+_NEIGHBOURS = (
+    (1, 0, 1.0), (-1, 0, 1.0), (0, 1, 1.0), (0, -1, 1.0),
+    (1, 1, SQRT2), (1, -1, SQRT2), (-1, 1, SQRT2), (-1, -1, SQRT2),
+)
+
+
+def inflate_boxes(boxes: np.ndarray, margin: float) -> np.ndarray:
+    """Boxes as rows (cx, cy, hx, hy) grown by ``margin`` on every side."""
+    out = np.asarray(boxes, dtype=np.float64).copy()
+    out[:, 2:] += margin
+    return out
+
+
+@dataclass(frozen=True)
+class OccupancyGrid:
+    """A regular grid over ``[low, high]`` whose cells are free or occupied.
+
+    low / high: (x, y) corners of the arena.
+    resolution: cell side in metres.
+    free: bool array of shape (nx, ny); ``free[i, j]`` is the cell whose centre is
+        ``low + (i + 0.5, j + 0.5) * resolution``.
+    """
+
+    low: tuple[float, float]
+    high: tuple[float, float]
+    resolution: float
+    free: np.ndarray = field(repr=False)
+
+    def __post_init__(self) -> None:
+        if self.resolution <= 0:
+            raise ValueError(f"resolution must be > 0, got {self.resolution}")
+        if self.free.ndim != 2 or self.free.dtype != bool:
+            raise ValueError(f"free must be a 2-D bool array, got {self.free.dtype} {self.free.shape}")
+        if not self.free.any():
+            raise ValueError("the occupancy grid has no free cell")
+
+    @classmethod
+    def from_boxes(
+        cls, low: tuple[float, float], high: tuple[float, float], resolution: float,
+        boxes: np.ndarray, wall_margin: float = 0.0,
+    ) -> "OccupancyGrid":
+        """Cells whose centre lies inside a box (cx, cy, hx, hy) or closer than
+        ``wall_margin`` to the arena border are occupied."""
+        nx = int(round((high[0] - low[0]) / resolution))
+        ny = int(round((high[1] - low[1]) / resolution))
+        xs = low[0] + (np.arange(nx) + 0.5) * resolution
+        ys = low[1] + (np.arange(ny) + 0.5) * resolution
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        free = (
+            (gx > low[0] + wall_margin) & (gx < high[0] - wall_margin)
+            & (gy > low[1] + wall_margin) & (gy < high[1] - wall_margin)
+        )
+        for cx, cy, hx, hy in np.asarray(boxes, dtype=np.float64):
+            free &= ~((np.abs(gx - cx) < hx) & (np.abs(gy - cy) < hy))
+        return cls(tuple(low), tuple(high), float(resolution), free)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.free.shape
+
+    def cell_of(self, xy: np.ndarray) -> np.ndarray:
+        """Integer cell indices (..., 2) of points (..., 2), clipped to the grid."""
+        xy = np.asarray(xy, dtype=np.float64)
+        idx = np.floor((xy - np.asarray(self.low)) / self.resolution).astype(np.int64)
+        return np.clip(idx, 0, np.asarray(self.shape) - 1)
+
+    def cell_centre(self, idx: np.ndarray) -> np.ndarray:
+        return np.asarray(self.low) + (np.asarray(idx, dtype=np.float64) + 0.5) * self.resolution
+
+    def nearest_free_cell(self) -> np.ndarray:
+        """For every cell, the flat index of the nearest free cell (itself if free)."""
+        best = np.arange(self.free.size)
+        occupied = np.argwhere(~self.free)
+        if len(occupied) == 0:
+            return best
+        # the nearest free cell of an occupied one lies on the free side of a border
+        pad = np.pad(~self.free, 1, constant_values=False)
+        near_occ = np.zeros_like(self.free)
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                near_occ |= pad[1 + di:pad.shape[0] - 1 + di, 1 + dj:pad.shape[1] - 1 + dj]
+        border = np.argwhere(self.free & near_occ)
+        if len(border) == 0:  # only the arena edge is occupied... never with a wall margin
+            border = np.argwhere(self.free)
+        for start in range(0, len(occupied), 1024):
+            chunk = occupied[start:start + 1024]
+            d2 = ((chunk[:, None, :] - border[None, :, :]) ** 2).sum(-1)
+            nearest = border[np.argmin(d2, axis=1)]
+            flat_occ = np.ravel_multi_index(chunk.T, self.shape)
+            best[flat_occ] = np.ravel_multi_index(nearest.T, self.shape)
+        return best
+
+
+def distance_field(free: np.ndarray, source: tuple[int, int], resolution: float) -> np.ndarray:
+    """Geodesic distance (metres) from cell ``source`` to every cell; inf where unreachable.
+
+    Moves are to the 8 neighbours; a diagonal move needs both side cells free, so
+    paths never cut an obstacle corner.
+    """
+    if not free[source]:
+        raise ValueError(f"source cell {source} is occupied")
+    nx, ny = free.shape
+    dist = np.full((nx + 2, ny + 2), np.inf)
+    pad_free = np.zeros((nx + 2, ny + 2), dtype=bool)
+    pad_free[1:-1, 1:-1] = free
+    dist[source[0] + 1, source[1] + 1] = 0.0
+    inner = (slice(1, -1), slice(1, -1))
+
+    def shifted(a: np.ndarray, di: int, dj: int) -> np.ndarray:
+        return a[1 + di:nx + 1 + di, 1 + dj:ny + 1 + dj]
+
+    diag_ok = {}
+    for di, dj, cost in _NEIGHBOURS:
+        if cost > 1.0:
+            diag_ok[(di, dj)] = shifted(pad_free, di, 0) & shifted(pad_free, 0, dj)
+    while True:
+        cur = dist[inner]
+        best = cur.copy()
+        for di, dj, cost in _NEIGHBOURS:
+            cand = shifted(dist, di, dj) + cost
+            if cost > 1.0:
+                cand = np.where(diag_ok[(di, dj)], cand, np.inf)
+            np.minimum(best, cand, out=best)
+        best[~free] = np.inf
+        if np.array_equal(best, cur):
+            break
+        dist[inner] = best
+    return dist[inner] * resolution
+
+
+def segments_hit_boxes(p: np.ndarray, q: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Whether each segment p->q (..., 2) crosses the interior of any box (cx, cy, hx, hy).
+
+    Slab test, vectorised over segments and boxes.
+    """
+    p = np.asarray(p, dtype=np.float64)[..., None, :]
+    d = np.asarray(q, dtype=np.float64)[..., None, :] - p
+    lo = boxes[:, :2] - boxes[:, 2:]
+    hi = boxes[:, :2] + boxes[:, 2:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (lo - p) * inv
+        t2 = (hi - p) * inv
+    tmin = np.minimum(t1, t2)
+    tmax = np.maximum(t1, t2)
+    # a zero direction component: inside the slab for all t, or never
+    parallel = d == 0
+    inside = (p > lo) & (p < hi)
+    tmin = np.where(parallel, np.where(inside, -np.inf, np.inf), tmin)
+    tmax = np.where(parallel, np.where(inside, np.inf, -np.inf), tmax)
+    enter = np.maximum(np.max(tmin, axis=-1), 0.0)
+    leave = np.minimum(np.min(tmax, axis=-1), 1.0)
+    return np.any(enter < leave - 1e-12, axis=-1)
+
+
+class GeodesicDistance:
+    """Batched shortest-path distances between points of an arena with box obstacles.
+
+    boxes: obstacle rows (cx, cy, hx, hy), already inflated by the robot radius.
+    grid: the occupancy grid of the same inflated boxes.
+    """
+
+    def __init__(self, grid: OccupancyGrid, boxes: np.ndarray, max_cached_fields: int = 2048) -> None:
+        self.grid = grid
+        self.boxes = np.asarray(boxes, dtype=np.float64)
+        self.max_cached_fields = max_cached_fields
+        self._nearest_free = grid.nearest_free_cell()
+        self._fields: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def field_from(self, flat_cell: int) -> np.ndarray:
+        """The distance field (flattened, float32) from a free cell; least recently used
+        fields are dropped beyond ``max_cached_fields`` (a 0.05 m field of the LoCoBot
+        room is 38 kB)."""
+        f = self._fields.get(flat_cell)
+        if f is None:
+            src = np.unravel_index(flat_cell, self.grid.shape)
+            f = distance_field(self.grid.free, (int(src[0]), int(src[1])), self.grid.resolution)
+            f = f.ravel().astype(np.float32)
+            self._fields[flat_cell] = f
+            if len(self._fields) > self.max_cached_fields:
+                self._fields.popitem(last=False)
+        else:
+            self._fields.move_to_end(flat_cell)
+        return f
+
+    def _free_cells(self, xy: np.ndarray) -> np.ndarray:
+        idx = self.grid.cell_of(xy)
+        flat = np.ravel_multi_index((idx[..., 0], idx[..., 1]), self.grid.shape)
+        return self._nearest_free[flat]
+
+    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Distance between points a (..., 2) and b (..., 2), broadcast."""
+        a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+        shape = a.shape[:-1]
+        a = a.reshape(-1, 2)
+        b = b.reshape(-1, 2)
+        out = np.linalg.norm(a - b, axis=-1)
+        blocked = segments_hit_boxes(a, b, self.boxes)
+        if blocked.any():
+            ca = self._free_cells(a[blocked])
+            cb = self._free_cells(b[blocked])
+            src, dst = (cb, ca) if len(np.unique(cb)) <= len(np.unique(ca)) else (ca, cb)
+            vals = np.empty(len(src))
+            for cell in np.unique(src):
+                sel = src == cell
+                vals[sel] = self.field_from(int(cell))[dst[sel]]
+            # the grid path can never be shorter than the straight line
+            out[blocked] = np.maximum(vals, out[blocked])
+        return out.reshape(shape)
