@@ -37,6 +37,7 @@ import hashlib
 import json
 import logging
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from decimal import Decimal, InvalidOperation
 
@@ -315,12 +316,13 @@ class MTurkRequester:
 
     def _create_hit(self, run: RunStore, hit: dict) -> dict:
         cfg = self.config
-        views = []
-        for q in hit["questions"]:
-            left, right = (q["left_state"], q["right_state"])
-            imgs = store_pair_images(self.image_store, run.run_id, self.env, left, right, q["goal"], cfg.image_size)
-            url = lambda key: self.image_store.presigned_url(key, expires_s=cfg.url_expiry_s)  # noqa: E731
-            views.append(QuestionView(q["qid"], url(imgs.goal), url(imgs.s_i), url(imgs.s_j)))
+        url = lambda key: self.image_store.presigned_url(key, expires_s=cfg.url_expiry_s)  # noqa: E731
+        store = lambda q: store_pair_images(self.image_store, run.run_id, self.env, q["left_state"],  # noqa: E731
+                                            q["right_state"], q["goal"], cfg.image_size)
+        with ThreadPoolExecutor(max_workers=8) as pool:  # S3 round trips dominate; boto3 clients are thread-safe
+            images = list(pool.map(store, hit["questions"]))
+        views = [QuestionView(q["qid"], url(im.goal), url(im.s_i), url(im.s_j))
+                 for q, im in zip(hit["questions"], images)]
         question = wrap_html_question(build_question_html(views, cfg.title, submit_url=SUBMIT_URLS[cfg.marketplace]))
         params = dict(MaxAssignments=cfg.assignments_per_hit, AutoApprovalDelayInSeconds=cfg.auto_approval_delay_s,
                       LifetimeInSeconds=cfg.lifetime_s, AssignmentDurationInSeconds=cfg.assignment_duration_s,
