@@ -27,7 +27,10 @@ class SceneRenderer:
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
 
     def render(self, data: mujoco.MjData, camera: str, width: int, height: int | None = None) -> np.ndarray:
-        """An RGB uint8 image (height, width, 3) of ``data`` seen from ``camera``."""
+        """An RGB uint8 image (height, width, 3) of ``data`` seen from ``camera``.
+
+        ``data`` must have its kinematics computed (``mj_kinematics``); camera and light
+        poses are updated here."""
         height = width if height is None else height
         key = (width, height)
         r = self._renderers.get(key)
@@ -35,6 +38,7 @@ class SceneRenderer:
             _ensure_offscreen_buffer(self.model, width, height)
             r = mujoco.Renderer(self.model, height=height, width=width)
             self._renderers[key] = r
+        mujoco.mj_camlight(self.model, data)
         r.update_scene(data, camera=camera)
         return r.render().copy()
 
