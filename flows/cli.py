@@ -1,0 +1,155 @@
+"""The ``gear`` command line.
+
+    gear run --env four_rooms --method gear --labeler oracle --steps 30000 --seed 0 --data-dir ./gear-data
+    gear run --run-id RUN_ID ...           # resume a run that was stopped
+    gear label serve --run-id RUN_ID       # the local labelling page
+    gear envs                               # list the environments
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer; give a positive number of env steps") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{value} is not accepted: the step budget must be a positive integer")
+    return value
+
+
+def _set_quiet_defaults() -> None:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    os.environ.setdefault("PREFECT_LOGGING_TO_API_BATCH_INTERVAL", "5")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from gear_core.config import LABELERS, METHODS
+
+    parser = argparse.ArgumentParser(prog="gear", description="GEAR: reset-free robot learning from asynchronous human feedback")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="train a policy (a Prefect flow, tracked in MLflow)")
+    run.add_argument("--env", default="four_rooms", help="environment (see `gear envs`)")
+    run.add_argument("--method", default="gear", choices=METHODS)
+    run.add_argument("--labeler", default="oracle", choices=LABELERS)
+    run.add_argument("--steps", type=_positive_int, default=30_000, help="env-step budget")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--data-dir", default="./gear-data", help="folder or s3://bucket/prefix for shards and labels")
+    run.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite file in the data dir)")
+    run.add_argument("--run-id", default=None, help="resume this run (or name a new one)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config field, e.g. --set policy.updates_per_round=100 (JSON values)")
+
+    sub.add_parser("envs", help="list the environments")
+
+    label = sub.add_parser("label", help="labelling tools")
+    label_sub = label.add_subparsers(dest="label_command", required=True)
+    serve = label_sub.add_parser("serve", help="serve the local labelling page for a run")
+    serve.add_argument("--run-id", required=True)
+    serve.add_argument("--data-dir", default="./gear-data")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8765)
+    serve.add_argument("--token", default=None, help="access token (default: a random one, printed)")
+    return parser
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r} is not KEY=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if isinstance(value, list):
+            value = tuple(value)
+        out[key.strip()] = value
+    return out
+
+
+def cmd_run(args) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from flows import progress as progress_events
+    from flows.gear_flow import build_config, gear_run_flow
+    from infra.blob_store import open_store
+
+    console = Console(stderr=True)
+    overrides = _parse_overrides(args.set)
+    build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
+    open_store(args.data_dir)  # an unusable data dir fails here, with its name
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
+                   TimeElapsedColumn(), console=console, transient=False)
+    task_id = bar.add_task(f"{args.env}/{args.method}", total=args.steps, status="starting Prefect + MLflow")
+    state = {"success": float("nan")}
+
+    def on_round(run_id, r, n_rounds, metrics):
+        if "eval_success_rate" in metrics:
+            state["success"] = metrics["eval_success_rate"]
+        labels = int(metrics.get("labels_total", 0))
+        bar.update(task_id, completed=metrics.get("env_steps", 0),
+                   status=f"steps {int(metrics.get('env_steps', 0))}/{args.steps}  success {state['success']:.2f}  labels {labels}")
+
+    progress_events.add_listener(on_round)
+    try:
+        with bar:
+            summary = gear_run_flow(env=args.env, method=args.method, labeler=args.labeler, steps=args.steps,
+                                    seed=args.seed, data_dir=args.data_dir, tracking_uri=args.tracking_uri,
+                                    run_id=args.run_id, overrides=overrides)
+    finally:
+        progress_events.remove_listener(on_round)
+    print(f"run id:            {summary['run_id']}")
+    print(f"MLflow run id:     {summary['mlflow_run_id']}")
+    print(f"success from rho0: {summary['final_success_rate']:.2f} (at {summary['env_steps']} env steps)")
+    print(f"labels used:       {summary['labels_used']}")
+    print(f"browse the run:    {summary['ui_command']}")
+    return 0
+
+
+def cmd_envs(args) -> int:
+    from envs import available_envs, make_env
+
+    for name in available_envs():
+        s = make_env(name).spec_
+        print(f"{name:12s} state {s.state_dim}-d, {s.n_actions} actions, episodes of {s.episode_length} steps")
+    return 0
+
+
+def cmd_label_serve(args) -> int:
+    from infra.label_web import serve_forever
+
+    return serve_forever(data_dir=args.data_dir, run_id=args.run_id, host=args.host, port=args.port, token=args.token)
+
+
+def main(argv: list[str] | None = None) -> int:
+    _set_quiet_defaults()
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return cmd_run(args)
+        if args.command == "envs":
+            return cmd_envs(args)
+        if args.command == "label" and args.label_command == "serve":
+            return cmd_label_serve(args)
+    except (ValueError, FileExistsError) as exc:
+        print(f"gear: error: {exc}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""The autonomous run: a Prefect flow that runs the GEAR DAG round after round.
+
+Each round::
+
+    collect(r) --> train_density(r)                             (gear)
+               --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge)
+               --> train_policy(r) --> evaluate(r)                 (every few rounds)
+
+Round 0 is the warm start: random exploration seeds the buffer, then every model is
+trained on it. Progress lives in storage (shards, checkpoints, run.json) and MLflow,
+so killing the flow at any moment and starting it again with the same ``run_id``
+continues the same run: same MLflow run, same step counter, the robot where the last
+shard left it, nothing collected or counted twice.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import replace
+
+from prefect import flow, get_run_logger
+
+from flows.progress import report_progress
+from gear_core.config import RunConfig
+from infra.blob_store import open_store
+from infra.shards import RunStore
+from infra.tracking import (
+    client_for,
+    default_artifact_root,
+    default_tracking_uri,
+    ensure_experiment,
+    log_metrics,
+    start_run,
+    ui_command,
+)
+from tasks.collect import collect, steps_through_round
+from tasks.context import RunContext
+from tasks.evaluate import evaluate
+from tasks.labels import harvest_labels, label_metrics, label_request
+from tasks.train import train_density, train_policy, train_proximity
+
+
+def build_config(env: str, method: str, labeler: str, steps: int, seed: int, overrides: dict | None) -> RunConfig:
+    """A RunConfig from flow parameters; ``overrides`` sets any other top-level field
+    or a nested one with a dotted key (``{"policy.updates_per_round": 100}``)."""
+    from envs import available_envs
+
+    if env not in available_envs():
+        raise ValueError(f"unknown env {env!r}; accepted: {', '.join(available_envs())}")
+    config = RunConfig(env=env, method=method, labeler=labeler, steps=steps, seed=seed)
+    for key, value in (overrides or {}).items():
+        parts = key.split(".")
+        if len(parts) == 1:
+            if not hasattr(config, key):
+                raise ValueError(f"unknown config field {key!r}")
+            config = replace(config, **{key: value})
+        elif len(parts) == 2 and hasattr(config, parts[0]) and hasattr(getattr(config, parts[0]), parts[1]):
+            sub = getattr(config, parts[0])
+            config = replace(config, **{parts[0]: replace(sub, **{parts[1]: value})})
+        else:
+            raise ValueError(f"unknown config field {key!r}")
+    return config
+
+
+def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id: str | None,
+             s3_endpoint_url: str | None = None) -> tuple[RunContext, int]:
+    """A new run, or the existing run ``run_id`` resumed. Returns (context, first round to do)."""
+    store = open_store(data_dir, endpoint_url=s3_endpoint_url)
+    tracking_uri = tracking_uri or default_tracking_uri(data_dir)
+    client = client_for(tracking_uri)
+    run_id = run_id or f"{config.env}-{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
+    run = RunStore(store, run_id)
+    state = run.read_state()
+    if state is not None:
+        stored = RunConfig.from_dict(state["config"])
+        for field in ("env", "method", "labeler", "seed"):
+            if getattr(stored, field) != getattr(config, field):
+                raise ValueError(f"run {run_id!r} exists with {field}={getattr(stored, field)!r}, "
+                                 f"not {getattr(config, field)!r}; resume it with the same {field} or pick a new run id")
+        config = replace(stored, steps=config.steps)  # a resumed run may be given a larger budget
+        mlflow_run_id = state["mlflow_run_id"]
+        client.update_run(mlflow_run_id, status="RUNNING")
+    else:
+        experiment_id = ensure_experiment(client, f"gear-{config.env}", default_artifact_root(tracking_uri))
+        params = config.to_params() | {"run_id": run_id, "data_dir": str(store.url)}
+        mlflow_run_id = start_run(client, experiment_id, run_id, params,
+                                  tags={"gear.run_id": run_id, "gear.env": config.env, "gear.method": config.method})
+    run.write_state({"config": config.to_dict(), "mlflow_run_id": mlflow_run_id, "tracking_uri": tracking_uri,
+                     "completed_rounds": (state or {}).get("completed_rounds", -1)})
+    ctx = RunContext(config=config, data_dir=str(store.url) if not data_dir.startswith("s3://") else data_dir,
+                     run_id=run_id, tracking_uri=tracking_uri, mlflow_run_id=mlflow_run_id,
+                     s3_endpoint_url=s3_endpoint_url)
+    first_round = (state or {}).get("completed_rounds", -1) + 1
+    return ctx, first_round
+
+
+def run_round(ctx: RunContext, r: int) -> dict[str, float]:
+    """One round of the DAG; returns the round's metrics."""
+    c = ctx.config
+    collected = collect.submit(ctx, r)
+    futures = {"policy": train_policy.submit(ctx, r, wait_for=[collected])}
+    if c.uses_density:
+        futures["density"] = train_density.submit(ctx, r, wait_for=[collected])
+    if c.uses_labels:
+        requested = label_request.submit(ctx, r, wait_for=[collected])
+        harvested = harvest_labels.submit(ctx, r, wait_for=[requested])
+        futures["proximity"] = train_proximity.submit(ctx, r, wait_for=[harvested])
+        futures["harvest"] = harvested
+    metrics: dict[str, float] = dict(collected.result()["metrics"])
+    for name, fut in futures.items():
+        out = fut.result()
+        if name == "harvest":
+            metrics["labels_new_harvested"] = float(out["new_labels"])
+        else:
+            metrics.update(out["metrics"])
+    env_steps = steps_through_round(ctx, r)
+    if r == 0 or r % c.eval_every_rounds == 0 or r == c.n_rounds:
+        metrics.update(evaluate.submit(ctx, r, env_steps, wait_for=[futures["policy"]]).result()["metrics"])
+    if c.uses_labels:
+        metrics.update(label_metrics(ctx))
+    metrics["env_steps"] = float(env_steps)
+    metrics["round"] = float(r)
+    return metrics
+
+
+@flow(name="gear-run")
+def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = "oracle", steps: int = 30_000,
+                  seed: int = 0, data_dir: str = "./gear-data", tracking_uri: str | None = None,
+                  run_id: str | None = None, overrides: dict | None = None,
+                  s3_endpoint_url: str | None = None) -> dict:
+    """Train one goal-conditioned policy reset-free, with labels from ``labeler``."""
+    logger = get_run_logger()
+    config = build_config(env, method, labeler, steps, seed, overrides)
+    ctx, first = open_run(config, data_dir, tracking_uri, run_id, s3_endpoint_url)
+    config = ctx.config
+    logger.info("run %s (MLflow run %s): rounds %d..%d", ctx.run_id, ctx.mlflow_run_id, first, config.n_rounds)
+    client = ctx.mlflow
+    last: dict[str, float] = {}
+    started = time.time()
+    for r in range(first, config.n_rounds + 1):
+        metrics = run_round(ctx, r)
+        metrics["wall_seconds"] = time.time() - started
+        log_metrics(client, ctx.mlflow_run_id, metrics, step=int(metrics["env_steps"]))
+        state = ctx.store.read_state() or {}
+        state["completed_rounds"] = r
+        ctx.store.write_state(state)
+        last.update(metrics)
+        report_progress(ctx.run_id, r, config.n_rounds, last)
+    summary = final_summary(ctx)
+    client.set_terminated(ctx.mlflow_run_id, status="FINISHED")
+    logger.info("finished: %s", summary)
+    return summary
+
+
+def final_summary(ctx: RunContext) -> dict:
+    client = ctx.mlflow
+    hist = client.get_metric_history(ctx.mlflow_run_id, "eval_success_rate")
+    labels = ctx.store.read_labels()
+    final = max(hist, key=lambda m: m.step) if hist else None
+    return {
+        "run_id": ctx.run_id,
+        "mlflow_run_id": ctx.mlflow_run_id,
+        "tracking_uri": ctx.tracking_uri,
+        "final_success_rate": final.value if final else float("nan"),
+        "env_steps": final.step if final else 0,
+        "labels_used": int(len(labels)),
+        "ui_command": ui_command(ctx.tracking_uri),
+    }

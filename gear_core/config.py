@@ -1,0 +1,208 @@
+"""Frozen configuration of every component, validated when built.
+
+Each field is documented once, here. ``RunConfig`` gathers the components and the
+run-level knobs; ``RunConfig.to_params()`` flattens it for MLflow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+METHODS = ("gear", "huge", "gcsl")
+LABELERS = ("oracle", "web", "mturk")
+
+
+def _positive(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        if not value > 0:
+            raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """hidden: widths of the MLP's hidden layers (the paper uses 400-600-600-300).
+    fourier_scale: input width multiplier of the trainable Fourier features (40 in
+        the paper); 0 disables them."""
+
+    hidden: tuple[int, ...] = (400, 600, 600, 300)
+    fourier_scale: int = 40
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"NetworkConfig.hidden must be positive widths, got {self.hidden!r}")
+        if self.fourier_scale < 0:
+            raise ValueError(f"NetworkConfig.fourier_scale must be >= 0, got {self.fourier_scale}")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """lr: Adam learning rate. batch_size / updates_per_round: hindsight batches per
+    training round. grad_clip: max gradient norm. relabel_window: the farthest a
+    relabelled goal lies after its step (in stored steps)."""
+
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    lr: float = 5e-4
+    batch_size: int = 256
+    updates_per_round: int = 300
+    grad_clip: float = 5.0
+    relabel_window: int = 50
+
+    def __post_init__(self) -> None:
+        _positive("PolicyConfig", lr=self.lr, batch_size=self.batch_size, grad_clip=self.grad_clip,
+                  updates_per_round=self.updates_per_round, relabel_window=self.relabel_window)
+
+
+@dataclass(frozen=True)
+class ProximityConfig:
+    """The goal selector d_phi(s, g) trained with the Bradley-Terry loss.
+    steps / batch_size: updates per training round. holdout: fraction of labels kept
+    out of training to measure accuracy."""
+
+    network: NetworkConfig = field(default_factory=lambda: NetworkConfig(hidden=(256, 256), fourier_scale=40))
+    lr: float = 1e-3
+    batch_size: int = 64
+    steps: int = 400
+    grad_clip: float = 5.0
+    holdout: float = 0.2
+
+    def __post_init__(self) -> None:
+        _positive("ProximityConfig", lr=self.lr, batch_size=self.batch_size, steps=self.steps,
+                  grad_clip=self.grad_clip)
+        if not 0.0 <= self.holdout < 1.0:
+            raise ValueError(f"ProximityConfig.holdout must be in [0, 1), got {self.holdout}")
+
+
+@dataclass(frozen=True)
+class DensityConfig:
+    """Tabular reachability density over (state, later state) cell pairs.
+    window: the farthest a "later state" lies after its step (stored steps).
+    threshold: epsilon, the pair count at which a candidate counts as reachable."""
+
+    window: int = 50
+    threshold: float = 5.0
+
+    def __post_init__(self) -> None:
+        _positive("DensityConfig", window=self.window, threshold=self.threshold)
+
+
+@dataclass(frozen=True)
+class ExplorationConfig:
+    """subgoal_every: k, steps between sub-goal choices. n_candidates: N states drawn
+    from the buffer at each choice. stop_window: the policy "stopped" when it moved
+    less than the env's stop threshold over this many steps. random_steps: H, random
+    actions after a stop (or when nothing is reachable). temperature: softmax
+    temperature of the sub-goal choice over -d_phi. action_temperature: sampling
+    temperature of the policy during collection (0 = greedy). epsilon: probability
+    of a uniformly random action during collection."""
+
+    subgoal_every: int = 5
+    n_candidates: int = 1000
+    stop_window: int = 10
+    random_steps: int = 20
+    temperature: float = 1.0
+    action_temperature: float = 1.0
+    epsilon: float = 0.1
+
+    def __post_init__(self) -> None:
+        _positive("ExplorationConfig", subgoal_every=self.subgoal_every, n_candidates=self.n_candidates,
+                  stop_window=self.stop_window, temperature=self.temperature)
+        if self.random_steps < 0 or self.action_temperature < 0 or not 0 <= self.epsilon <= 1:
+            raise ValueError("ExplorationConfig: random_steps and action_temperature must be >= 0 "
+                             f"and epsilon in [0, 1]; got {self.random_steps}, {self.action_temperature}, {self.epsilon}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run.
+
+    env / method / labeler: what to train, how (gear, huge, gcsl), with which labels.
+    steps: env-step budget of the run. seed: seeds every generator of the run.
+    round_steps: env steps collected per round (one collect task).
+    warmup_steps: random-action steps that seed the buffer before the first round.
+    labels_per_round: comparisons requested per round (0 for gcsl).
+    max_labels: stop requesting once this many have been requested (0 = no cap).
+    oracle_noise: probability the oracle labeller flips an answer.
+    eval_every_rounds / eval_episodes: checkpoint evaluation from rho_0.
+    """
+
+    env: str = "four_rooms"
+    method: str = "gear"
+    labeler: str = "oracle"
+    steps: int = 30_000
+    seed: int = 0
+    round_steps: int = 1000
+    warmup_steps: int = 1000
+    labels_per_round: int = 100
+    max_labels: int = 0
+    oracle_noise: float = 0.0
+    eval_every_rounds: int = 5
+    eval_episodes: int = 10
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    proximity: ProximityConfig = field(default_factory=ProximityConfig)
+    density: DensityConfig = field(default_factory=DensityConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; accepted: {', '.join(METHODS)}")
+        if self.labeler not in LABELERS:
+            raise ValueError(f"unknown labeler {self.labeler!r}; accepted: {', '.join(LABELERS)}")
+        if not isinstance(self.steps, int) or self.steps <= 0:
+            raise ValueError(f"steps (the env-step budget) must be a positive integer, got {self.steps!r}")
+        if self.round_steps <= 0 or self.warmup_steps < 0:
+            raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
+        if self.labels_per_round < 0 or self.max_labels < 0:
+            raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
+        if not 0.0 <= self.oracle_noise <= 0.5:
+            raise ValueError(f"oracle_noise must be in [0, 0.5], got {self.oracle_noise}")
+        if self.eval_every_rounds <= 0 or self.eval_episodes <= 0:
+            raise ValueError("eval_every_rounds and eval_episodes must be > 0")
+
+    @property
+    def uses_labels(self) -> bool:
+        return self.method != "gcsl"
+
+    @property
+    def uses_density(self) -> bool:
+        return self.method == "gear"
+
+    @property
+    def n_rounds(self) -> int:
+        return -(-max(self.steps - self.warmup_steps, 0) // self.round_steps)
+
+    def with_overrides(self, **kwargs) -> "RunConfig":
+        return replace(self, **kwargs)
+
+    def to_params(self) -> dict[str, str]:
+        """Every config value, flattened with dotted keys (for MLflow params)."""
+        out: dict[str, str] = {}
+
+        def walk(prefix: str, obj) -> None:
+            for f in fields(obj):
+                value = getattr(obj, f.name)
+                key = f"{prefix}{f.name}"
+                if hasattr(value, "__dataclass_fields__"):
+                    walk(key + ".", value)
+                else:
+                    out[key] = str(value)
+
+        walk("", self)
+        return out
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "RunConfig":
+        def net(x):
+            return NetworkConfig(hidden=tuple(x["hidden"]), fourier_scale=x["fourier_scale"])
+
+        d = dict(d)
+        pol = dict(d.pop("policy"))
+        pol["network"] = net(pol["network"])
+        prox = dict(d.pop("proximity"))
+        prox["network"] = net(prox["network"])
+        dens = DensityConfig(**d.pop("density"))
+        expl = ExplorationConfig(**d.pop("exploration"))
+        return RunConfig(**d, policy=PolicyConfig(**pol), proximity=ProximityConfig(**prox),
+                         density=dens, exploration=expl)

@@ -1,0 +1,188 @@
+"""The reset-free exploration loop.
+
+The robot is never reset. Episodes of ``episode_length`` steps alternate between the
+forward goal (the task) and the backward goal (the initial state); an episode ends
+early when its goal is reached. Within an episode, every k steps a sub-goal is chosen:
+
+* gcsl: the episode's goal itself (no human signal);
+* huge: a buffer state drawn by softmax(-d_phi(c, g)) over N candidates;
+* gear: the same, but only among candidates the density says are reachable from
+  where the robot is; when none is, the robot explores at random for H steps.
+
+The policy is commanded the sub-goal. When it "stops" (moved less than the env's stop
+threshold over the last ``stop_window`` steps) it takes H random actions. Steps that
+did not move the robot are not stored (redundant states).
+
+Everything the loop needs comes in as arguments (env, models, candidates, rng); it
+returns the steps it took as arrays plus the carry to continue from next time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from gear_core.config import ExplorationConfig
+from gear_core.subgoals import sample_subgoal
+
+
+class _Policy(Protocol):
+    def act(self, states, goals, rng, temperature: float = 0.0) -> np.ndarray: ...
+
+
+class _Proximity(Protocol):
+    def distance(self, states, goals) -> np.ndarray: ...
+
+
+class _Density(Protocol):
+    def reachable(self, state, candidates, threshold: float) -> np.ndarray: ...
+
+
+@dataclass
+class ExplorerCarry:
+    """What exploration continues from: which goal is commanded and the episode count."""
+
+    direction: int = 0  # 0: forward (task) goal, 1: backward goal (initial state)
+    episode: int = 0
+
+
+@dataclass
+class ExplorationStats:
+    subgoal_choices: int = 0
+    subgoals_reached: int = 0
+    candidates_seen: int = 0
+    candidates_reachable: int = 0
+    stops: int = 0
+    no_reachable: int = 0
+    goals_reached: int = 0
+    episodes: int = 0
+    steps_taken: int = 0
+    steps_stored: int = 0
+
+    def as_metrics(self) -> dict[str, float]:
+        def ratio(a, b):
+            return float(a / b) if b else float("nan")
+
+        return {
+            "fraction_candidates_reachable": ratio(self.candidates_reachable, self.candidates_seen),
+            "fraction_subgoals_reached": ratio(self.subgoals_reached, self.subgoal_choices),
+            "stops_per_episode": ratio(self.stops, self.episodes),
+            "task_goals_reached": float(self.goals_reached),
+            "episodes": float(self.episodes),
+            "fraction_steps_stored": ratio(self.steps_stored, self.steps_taken),
+        }
+
+
+@dataclass
+class _Recorder:
+    state_dim: int
+    rows: dict[str, list] = field(default_factory=lambda: {k: [] for k in (
+        "state", "action", "next_state", "goal", "subgoal", "direction", "random", "episode", "step",
+        "oracle_distance", "success")})
+
+    def add(self, **kw) -> None:
+        for k, v in kw.items():
+            self.rows[k].append(v)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        d = self.state_dim
+        out = {}
+        for k, v in self.rows.items():
+            if k in ("state", "next_state", "goal", "subgoal"):
+                out[k] = np.asarray(v, dtype=np.float64).reshape(-1, d)
+            elif k in ("random", "success"):
+                out[k] = np.asarray(v, dtype=bool)
+            elif k == "oracle_distance":
+                out[k] = np.asarray(v, dtype=np.float64)
+            else:
+                out[k] = np.asarray(v, dtype=np.int64)
+        return out
+
+
+def choose_subgoal(method: str, state: np.ndarray, goal: np.ndarray, candidates: np.ndarray | None,
+                   proximity: _Proximity | None, density: _Density | None, density_threshold: float,
+                   config: ExplorationConfig, rng: np.random.Generator, stats: ExplorationStats) -> np.ndarray | None:
+    """The sub-goal to command, or None for random exploration."""
+    if method == "gcsl" or proximity is None or candidates is None or len(candidates) == 0:
+        return goal
+    n = min(config.n_candidates, len(candidates))
+    cand = candidates[rng.integers(0, len(candidates), size=n)]
+    dist = proximity.distance(cand, goal)
+    mask = None
+    if method == "gear" and density is not None:
+        mask = density.reachable(state, cand, density_threshold)
+        stats.candidates_seen += n
+        stats.candidates_reachable += int(mask.sum())
+    idx = sample_subgoal(dist, mask, config.temperature, rng)
+    if idx is None:
+        stats.no_reachable += 1
+        return None
+    return cand[idx]
+
+
+def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _Proximity | None,
+            density: _Density | None, density_threshold: float, candidates: np.ndarray | None,
+            config: ExplorationConfig, rng: np.random.Generator, carry: ExplorerCarry,
+            ) -> tuple[dict[str, np.ndarray], ExplorerCarry, ExplorationStats]:
+    """Runs ``n_steps`` env steps from wherever the env is. ``policy=None`` takes
+    uniformly random actions (the warm start)."""
+    spec = env.spec_
+    rec = _Recorder(spec.state_dim)
+    stats = ExplorationStats()
+    carry = ExplorerCarry(carry.direction, carry.episode)
+    steps = 0
+    while steps < n_steps:
+        goal = env.forward_goal if carry.direction == 0 else env.backward_goal
+        env.set_goal(goal)
+        history = [env.state]
+        random_left = 0
+        subgoal: np.ndarray | None = goal
+        need_subgoal = True
+        t = 0
+        while t < spec.episode_length and steps < n_steps:
+            s = env.state
+            if policy is not None and random_left == 0 and (need_subgoal or t % config.subgoal_every == 0):
+                subgoal = choose_subgoal(method, s, goal, candidates, proximity, density, density_threshold,
+                                         config, rng, stats)
+                stats.subgoal_choices += 1
+                need_subgoal = False
+                if subgoal is None:
+                    random_left = max(1, config.random_steps)
+                    subgoal = goal
+            if policy is None or random_left > 0 or rng.random() < config.epsilon:
+                action = int(rng.integers(spec.n_actions))
+                is_random = True
+                random_left = max(0, random_left - 1)
+            else:
+                action = int(policy.act(s, subgoal, rng, temperature=config.action_temperature)[0])
+                is_random = False
+            _, _, _, _, info = env.step(action)
+            s2 = env.state
+            rec.add(state=s, action=action, next_state=s2, goal=goal, subgoal=subgoal,
+                    direction=carry.direction, random=is_random, episode=carry.episode, step=t,
+                    oracle_distance=info["oracle_distance"], success=info["is_success"])
+            t += 1
+            steps += 1
+            history.append(s2)
+            if info["is_success"]:
+                stats.goals_reached += 1
+                break
+            if policy is not None and not is_random and np.linalg.norm(s2 - subgoal) < spec.success_threshold:
+                stats.subgoals_reached += 1
+                need_subgoal = True
+            if (policy is not None and random_left == 0 and len(history) > config.stop_window
+                    and np.linalg.norm(history[-1 - config.stop_window] - s2) < spec.stop_threshold):
+                stats.stops += 1
+                random_left = config.random_steps
+                history = [s2]
+        carry.direction ^= 1
+        carry.episode += 1
+        stats.episodes += 1
+    out = rec.arrays()
+    moved = np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9
+    stats.steps_taken = len(moved)
+    stats.steps_stored = int(moved.sum())
+    out = {k: v[moved] for k, v in out.items()}
+    return out, carry, stats

@@ -1,0 +1,67 @@
+"""The goal-conditioned policy pi(a | s, g) over discrete actions, trained by GCSL."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from gear_core.config import PolicyConfig
+from gear_core.networks import GoalConditionedMLP, as_tensor
+from gear_core.relabel import hindsight_indices, relabel_batch, stream_ends
+
+
+class GoalPolicy(nn.Module):
+    def __init__(self, state_low, state_high, n_actions: int, config: PolicyConfig, seed: int) -> None:
+        super().__init__()
+        self.n_actions = n_actions
+        self.model = GoalConditionedMLP(state_low, state_high, n_actions, config.network, seed)
+
+    def logits(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return self.model(states, goals)
+
+    @torch.no_grad()
+    def act(self, states: np.ndarray, goals: np.ndarray, rng: np.random.Generator, temperature: float = 0.0) -> np.ndarray:
+        """Actions for a batch of (state, goal): greedy when temperature is 0, else
+        sampled from softmax(logits / temperature) with ``rng``."""
+        s = np.atleast_2d(states)
+        g = np.atleast_2d(goals)
+        logits = self.logits(as_tensor(s), as_tensor(g)).numpy().astype(np.float64)
+        if temperature <= 0:
+            return logits.argmax(axis=-1)
+        z = logits / temperature
+        z -= z.max(axis=-1, keepdims=True)
+        p = np.exp(z)
+        p /= p.sum(axis=-1, keepdims=True)
+        u = rng.random((len(p), 1))
+        return np.minimum((p.cumsum(axis=-1) < u).sum(axis=-1), self.n_actions - 1)
+
+
+def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: np.ndarray, actions: np.ndarray,
+                 next_states: np.ndarray, stream_ids: np.ndarray, config: PolicyConfig,
+                 rng: np.random.Generator) -> dict[str, float]:
+    """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
+    batches. Returns the mean loss and the accuracy on the last batches."""
+    ends = stream_ends(stream_ids)
+    s_t = as_tensor(states)
+    ns_t = as_tensor(next_states)
+    a_t = torch.as_tensor(np.asarray(actions), dtype=torch.long)
+    losses, accs = [], []
+    policy.train()
+    for _ in range(config.updates_per_round):
+        t1, t2 = hindsight_indices(ends, config.relabel_window, config.batch_size, rng)
+        t1_t = torch.as_tensor(t1)
+        logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
+        loss = nn.functional.cross_entropy(logits, a_t[t1_t])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
+        optimizer.step()
+        losses.append(loss.item())
+        accs.append((logits.argmax(-1) == a_t[t1_t]).float().mean().item())
+    policy.eval()
+    k = max(1, len(losses) // 10)
+    return {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
+
+
+__all__ = ["GoalPolicy", "train_policy", "relabel_batch"]

@@ -1,0 +1,53 @@
+"""Hindsight relabelling (GCSL) as pure functions over arrays.
+
+The buffer is a set of streams: runs of consecutive stored steps (a stream is what the
+robot did without a break; reset-free, that is a whole shard). For step t1 of a stream
+a relabelled goal is the state reached after a later-or-equal step t2 of the same
+stream, at most ``window`` steps on: goal = next_state[t2], t1 <= t2 < t1 + window. The
+action taken at t1 is then a good action for reaching that goal from states[t1].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def stream_ends(stream_ids: np.ndarray) -> np.ndarray:
+    """For each row, the index of the last row of its stream (rows grouped by stream)."""
+    stream_ids = np.asarray(stream_ids)
+    n = len(stream_ids)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    change = np.flatnonzero(stream_ids[1:] != stream_ids[:-1])
+    last = np.append(change, n - 1)
+    starts = np.insert(change + 1, 0, 0)
+    ends = np.empty(n, dtype=np.int64)
+    for s, e in zip(starts, last):
+        ends[s : e + 1] = e
+    return ends
+
+
+def hindsight_indices(ends: np.ndarray, window: int, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (t1, t2) with t1 <= t2 <= ends[t1] and t2 - t1 < window, t1 uniform."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    n = len(ends)
+    if n == 0:
+        raise ValueError("cannot relabel an empty buffer")
+    t1 = rng.integers(0, n, size=batch)
+    hi = np.minimum(t1 + window - 1, ends[t1])
+    t2 = t1 + np.floor(rng.random(batch) * (hi - t1 + 1)).astype(np.int64)
+    return t1, t2
+
+
+def relabel_batch(states: np.ndarray, actions: np.ndarray, next_states: np.ndarray, ends: np.ndarray,
+                  window: int, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(state, relabelled goal, action) triples for supervised goal-reaching."""
+    t1, t2 = hindsight_indices(ends, window, batch, rng)
+    return states[t1], next_states[t2], actions[t1]
+
+
+def remove_stationary(states: np.ndarray, next_states: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Mask of steps that moved the robot: a step whose next state equals its state
+    (a no-op, a push against a wall) is redundant and not stored."""
+    return np.linalg.norm(np.asarray(next_states) - np.asarray(states), axis=-1) > tol

@@ -1,0 +1,50 @@
+"""What every task is handed: where the run lives. Everything else a task needs it
+reads from storage (shards, labels, checkpoints) and MLflow, so a task can run in
+another process, on another machine, or after a restart."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+
+from envs import make_env
+from gear_core.config import RunConfig
+from infra.blob_store import open_store
+from infra.shards import RunStore
+from infra.tracking import client_for
+
+
+@dataclass(frozen=True)
+class RunContext:
+    config: RunConfig
+    data_dir: str
+    run_id: str
+    tracking_uri: str
+    mlflow_run_id: str
+    s3_endpoint_url: str | None = None
+
+    @cached_property
+    def store(self) -> RunStore:
+        return RunStore(open_store(self.data_dir, endpoint_url=self.s3_endpoint_url), self.run_id)
+
+    @cached_property
+    def mlflow(self):
+        return client_for(self.tracking_uri)
+
+    def make_env(self):
+        return make_env(self.config.env)
+
+    def seed_for(self, purpose: str, round_index: int) -> int:
+        """A distinct, reproducible seed for each (purpose, round) of the run."""
+        tag = sum((i + 1) * ord(c) for i, c in enumerate(purpose))
+        return (self.config.seed * 1_000_003 + round_index * 7919 + tag) % (2**31 - 1)
+
+
+def configure_torch() -> None:
+    """Torch threads: as many as the machine's cores (GEAR_TORCH_THREADS overrides)."""
+    n = int(os.environ.get("GEAR_TORCH_THREADS", "0") or 0) or max(1, os.cpu_count() or 1)
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)

@@ -1,0 +1,38 @@
+"""The ``evaluate`` task: load the round's policy checkpoint, roll it out from rho_0
+commanding the task goal (EARL protocol), log the result and the checkpoints to MLflow."""
+
+from __future__ import annotations
+
+import numpy as np
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from gear_core.evaluation import evaluate_policy
+from infra.tracking import log_bytes
+from infra.video import encode_mp4, image_strip_png
+from tasks.context import RunContext, configure_torch
+from tasks.models import latest_key, load_latest_policy
+
+
+@task(name="evaluate", cache_policy=NO_CACHE, retries=1)
+def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: bool = True) -> dict:
+    configure_torch()
+    policy = load_latest_policy(ctx, upto_round=round_index)
+    if policy is None:
+        raise RuntimeError(f"no policy checkpoint up to round {round_index} in {ctx.store.base}")
+    rng = np.random.default_rng(ctx.seed_for("evaluate", round_index))
+    result = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng)
+    metrics = result.as_metrics()
+    if log_artifacts:
+        client = ctx.mlflow
+        for kind in ("policy", "proximity", "density"):
+            found = latest_key(ctx, kind, upto_round=round_index)
+            if found is not None:
+                log_bytes(client, ctx.mlflow_run_id, ctx.store.store.get_bytes(found[1]), "checkpoints",
+                          f"{kind}-{found[0]:06d}.pt")
+        env = ctx.make_env()
+        goal = env.forward_goal
+        frames = [env.render_state(s, goal, size=128) for s in result.first_trajectory]
+        log_bytes(client, ctx.mlflow_run_id, encode_mp4(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.mp4")
+        log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
+    return {"metrics": metrics, "env_steps": env_steps}

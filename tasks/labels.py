@@ -1,0 +1,104 @@
+"""Label tasks: ``label_request`` queues comparisons, ``harvest_labels`` brings in
+whatever answers have arrived. Neither waits for a person."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from infra.label_sources import HarvestReport, LabelSource, OracleConfig, OracleLabelSource
+from tasks.buffer import frame_states
+from tasks.context import RunContext
+
+RECENT_SHARDS = 5
+
+
+def make_label_source(ctx: RunContext, round_index: int) -> LabelSource:
+    """The configured source: oracle (here), web page or MTurk HITs (infra)."""
+    c = ctx.config
+    if c.labeler == "oracle":
+        env = ctx.make_env()
+        rng = np.random.default_rng(ctx.seed_for("oracle", round_index))
+        return OracleLabelSource(env.oracle_distance, OracleConfig(noise=c.oracle_noise), rng)
+    if c.labeler == "web":
+        from infra.label_web import WebLabelSource
+
+        return WebLabelSource()
+    if c.labeler == "mturk":
+        from infra.mturk_client import mturk_source_from_environment
+
+        return mturk_source_from_environment(ctx.store, ctx.make_env(), ctx.config)
+    raise ValueError(f"unknown labeler {c.labeler!r}; accepted: oracle, web, mturk")
+
+
+def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.DataFrame:
+    """``n_pairs`` pairs of states from the most recent shards, each with a goal: the
+    forward and the backward goal in turn (one proximity model serves both)."""
+    store = ctx.store
+    env = ctx.make_env()
+    d = env.spec_.state_dim
+    ids = [i for i in store.shard_ids() if i <= round_index][-RECENT_SHARDS:]
+    states = np.concatenate([frame_states(store.read_shard(i), "next_obs", d) for i in ids]) if ids else np.zeros((0, d))
+    if len(states) < 2 or n_pairs == 0:
+        return pd.DataFrame(columns=["pair_id", "s_i", "s_j", "goal", "request_id"])
+    rng = np.random.default_rng(ctx.seed_for("pairs", round_index))
+    i = rng.integers(0, len(states), n_pairs)
+    j = (i + rng.integers(1, len(states), n_pairs)) % len(states)
+    goals = np.where((np.arange(n_pairs) % 2 == 0)[:, None], env.forward_goal, env.backward_goal)
+    request_id = f"round-{round_index:06d}"
+    return pd.DataFrame({
+        "pair_id": [f"{request_id}-{k:05d}" for k in range(n_pairs)],
+        "s_i": list(states[i]), "s_j": list(states[j]), "goal": list(goals),
+        "request_id": request_id,
+    })
+
+
+@task(name="label_request", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1)
+def label_request(ctx: RunContext, round_index: int) -> dict:
+    """Queues this round's comparisons with the label source. Idempotent per round."""
+    c = ctx.config
+    store = ctx.store
+    request_id = f"round-{round_index:06d}"
+    if not c.uses_labels or c.labels_per_round == 0:
+        return {"requested": 0, "skipped": True}
+    if request_id in store.request_ids():
+        return {"requested": 0, "skipped": True}
+    already = sum(len(store.read_request(r)) for r in store.request_ids())
+    n = c.labels_per_round if c.max_labels == 0 else max(0, min(c.labels_per_round, c.max_labels - already))
+    if n == 0:
+        return {"requested": 0, "skipped": True}
+    pairs = comparison_pairs(ctx, round_index, n)
+    if pairs.empty:
+        return {"requested": 0, "skipped": True}
+    source = make_label_source(ctx, round_index)
+    source.request(store, request_id, pairs)
+    # the request is recorded last: a crash before this line makes the retry ask again,
+    # and label ids (per pair) keep answers from being counted twice
+    store.write_request(request_id, pairs)
+    return {"requested": len(pairs), "skipped": False}
+
+
+@task(name="harvest_labels", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=2)
+def harvest_labels(ctx: RunContext, round_index: int) -> dict:
+    """Brings in answers that arrived since the last harvest (none to wait for)."""
+    if not ctx.config.uses_labels:
+        return {"new_labels": 0}
+    report: HarvestReport = make_label_source(ctx, round_index).harvest(ctx.store)
+    return {
+        "new_labels": report.new_labels,
+        "annotators": sorted(report.annotators),
+        "accepted_assignments": report.accepted_assignments,
+        "rejected_assignments": report.rejected_assignments,
+        "spent_usd": report.spent_usd,
+    }
+
+
+def label_metrics(ctx: RunContext) -> dict[str, float]:
+    """Labels by source, distinct annotators: logged per round."""
+    labels = ctx.store.read_labels()
+    out = {"labels_total": float(len(labels)), "annotators_distinct": float(labels["annotator"].nunique()) if len(labels) else 0.0}
+    for source, n in labels["source"].value_counts().items() if len(labels) else []:
+        out[f"labels_{source}"] = float(n)
+    return out

@@ -1,0 +1,51 @@
+"""Loading and saving the run's model checkpoints in its store."""
+
+from __future__ import annotations
+
+import re
+
+from gear_core.density import TabularDensity
+from infra.checkpoints import density_from_bytes, policy_from_bytes, proximity_from_bytes
+from tasks.context import RunContext
+
+_ROUND_RE = re.compile(r"-(\d+)\.pt$")
+
+
+def checkpoint_rounds(ctx: RunContext, kind: str) -> list[tuple[int, str]]:
+    out = []
+    for key in ctx.store.store.list(f"{ctx.store.base}/checkpoints/"):
+        name = key.rsplit("/", 1)[1]
+        m = _ROUND_RE.search(name)
+        if name.startswith(f"{kind}-") and m:
+            out.append((int(m.group(1)), key))
+    return sorted(out)
+
+
+def latest_key(ctx: RunContext, kind: str, upto_round: int | None = None) -> tuple[int, str] | None:
+    rounds = [(r, k) for r, k in checkpoint_rounds(ctx, kind) if upto_round is None or r <= upto_round]
+    return rounds[-1] if rounds else None
+
+
+def load_latest_policy(ctx: RunContext, upto_round: int | None = None, with_checkpoint: bool = False):
+    found = latest_key(ctx, "policy", upto_round)
+    if found is None:
+        return (None, None) if with_checkpoint else None
+    policy, ck = policy_from_bytes(ctx.store.store.get_bytes(found[1]), ctx.config.policy)
+    return (policy, ck) if with_checkpoint else policy
+
+
+def load_latest_proximity(ctx: RunContext, upto_round: int | None = None, with_checkpoint: bool = False):
+    found = latest_key(ctx, "proximity", upto_round)
+    if found is None:
+        return (None, None) if with_checkpoint else None
+    model, ck = proximity_from_bytes(ctx.store.store.get_bytes(found[1]))
+    return (model, ck) if with_checkpoint else model
+
+
+def load_latest_density(ctx: RunContext, upto_round: int | None = None,
+                        with_counted: bool = False) -> TabularDensity | tuple | None:
+    found = latest_key(ctx, "density", upto_round)
+    if found is None:
+        return (None, []) if with_counted else None
+    density, counted = density_from_bytes(ctx.store.store.get_bytes(found[1]))
+    return (density, counted) if with_counted else density

@@ -1,0 +1,94 @@
+"""Training tasks: ``train_policy``, ``train_proximity`` and ``train_density``.
+
+Each warm-starts from the previous round's checkpoint in the store, trains on what the
+store holds now, and writes the checkpoint for this round. A round whose checkpoint
+exists already is not trained again (idempotent after a crash)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from gear_core.density import TabularDensity
+from gear_core.policy import GoalPolicy, train_policy as gcsl_train
+from gear_core.proximity import ProximityModel, train_proximity as bt_train
+from infra.checkpoints import density_to_bytes, policy_to_bytes, proximity_to_bytes
+from infra.shards import labels_to_arrays
+from tasks.buffer import Buffer, frame_states, load_buffer
+from tasks.context import RunContext, configure_torch
+from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
+
+
+@task(name="train_policy", cache_policy=NO_CACHE, retries=1)
+def train_policy(ctx: RunContext, round_index: int) -> dict:
+    store, c = ctx.store, ctx.config
+    key = store.checkpoint_key("policy", round_index)
+    if store.store.exists(key):
+        return {"skipped": True, "metrics": {}}
+    configure_torch()
+    spec = ctx.make_env().spec_
+    policy, ck = load_latest_policy(ctx, upto_round=round_index - 1, with_checkpoint=True)
+    if policy is None:
+        policy = GoalPolicy(spec.low, spec.high, spec.n_actions, c.policy, ctx.seed_for("policy-init", 0))
+    optimizer = torch.optim.Adam(policy.parameters(), lr=c.policy.lr)
+    if ck is not None and ck.get("optimizer"):
+        optimizer.load_state_dict(ck["optimizer"])
+    buf: Buffer = load_buffer(store, spec.state_dim, upto_shard=round_index)
+    torch.manual_seed(ctx.seed_for("policy-torch", round_index))
+    rng = np.random.default_rng(ctx.seed_for("policy", round_index))
+    metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng)
+    store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0)))
+    metrics["buffer_rows"] = float(len(buf))
+    return {"skipped": False, "metrics": metrics}
+
+
+@task(name="train_proximity", cache_policy=NO_CACHE, retries=1)
+def train_proximity(ctx: RunContext, round_index: int) -> dict:
+    """Bradley-Terry on every label that has arrived so far; never waits for more."""
+    store, c = ctx.store, ctx.config
+    key = store.checkpoint_key("proximity", round_index)
+    if store.store.exists(key):
+        return {"skipped": True, "metrics": {}}
+    labels = store.read_labels()
+    s_i, s_j, goals, y = labels_to_arrays(labels)
+    if len(y) == 0:
+        return {"skipped": True, "metrics": {"labels_used": 0.0}}
+    configure_torch()
+    spec = ctx.make_env().spec_
+    model, ck = load_latest_proximity(ctx, upto_round=round_index - 1, with_checkpoint=True)
+    if model is None:
+        model = ProximityModel(spec.low, spec.high, c.proximity, ctx.seed_for("proximity-init", 0))
+    optimizer = torch.optim.Adam(model.parameters(), lr=c.proximity.lr)
+    if ck is not None and ck.get("optimizer"):
+        optimizer.load_state_dict(ck["optimizer"])
+    torch.manual_seed(ctx.seed_for("proximity-torch", round_index))
+    rng = np.random.default_rng(ctx.seed_for("proximity", round_index))
+    metrics = bt_train(model, optimizer, s_i, s_j, goals, y, c.proximity, rng)
+    store.store.put_bytes(key, proximity_to_bytes(model, optimizer, c.env, c.proximity, ctx.seed_for("proximity-init", 0)))
+    metrics["labels_used"] = float(len(labels))
+    metrics["labels_unknown"] = float((labels["answer"] == "unknown").sum())
+    return {"skipped": False, "metrics": metrics}
+
+
+@task(name="train_density", cache_policy=NO_CACHE, retries=1)
+def train_density(ctx: RunContext, round_index: int) -> dict:
+    """Adds the shards not counted yet to the previous tabular density."""
+    store, c = ctx.store, ctx.config
+    key = store.checkpoint_key("density", round_index)
+    if store.store.exists(key):
+        return {"skipped": True, "metrics": {}}
+    spec = ctx.make_env().spec_
+    density, counted = load_latest_density(ctx, upto_round=round_index - 1, with_counted=True)
+    if density is None:
+        density, counted = TabularDensity(spec.low, spec.high, spec.density_bins), []
+    new = [i for i in store.shard_ids() if i <= round_index and i not in set(counted)]
+    added = 0
+    for i in new:
+        df = store.read_shard(i)
+        added += density.add_streams(frame_states(df, "obs", spec.state_dim), frame_states(df, "next_obs", spec.state_dim),
+                                     df["shard_id"].to_numpy(), c.density.window)
+    store.store.put_bytes(key, density_to_bytes(density, sorted(set(counted) | set(new))))
+    return {"skipped": False, "metrics": {"density_pairs": float(density.total_pairs),
+                                          "density_cell_pairs": float(len(density.keys)), "density_pairs_added": float(added)}}

@@ -1,0 +1,116 @@
+"""Four Rooms: geometry of the oracle, walls, determinism, Gymnasium compliance."""
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from envs import make_env
+from envs.four_rooms import FOUR_ROOMS_SPEC, WALLS, move
+from envs.geometry import segments_block
+
+
+@pytest.fixture
+def env():
+    return make_env("four_rooms")
+
+
+def test_passes_gymnasium_env_checker(env):
+    check_env(env, skip_render_check=True)
+
+
+def test_straight_line_distance_inside_a_room(env):
+    assert env.oracle_distance(np.array([0.1, 0.1]), np.array([0.4, 0.5])) == pytest.approx(0.5)
+
+
+def test_distance_through_one_door_bends_at_the_door_corner(env):
+    # top-left room to bottom-left room: the straight line crosses the wall at y=0 left
+    # of the door (x in (-0.4, -0.2)), so the path bends at the corner (-0.4, 0)
+    s, g = np.array([-0.5, 0.3]), np.array([-0.5, -0.3])
+    corner = np.array([-0.4, 0.0])
+    expected = np.linalg.norm(s - corner) + np.linalg.norm(corner - g)
+    assert env.oracle_distance(s, g) == pytest.approx(expected)
+    assert expected > np.linalg.norm(s - g) + 0.01
+
+
+def test_distance_from_start_to_task_goal_goes_through_three_doors(env):
+    start, goal = np.array([0.4, -0.4]), np.array([0.25, 0.25])
+    corners = [np.array(c) for c in ((0.0, -0.2), (-0.2, 0.0), (0.0, 0.2))]
+    pts = [start, *corners, goal]
+    expected = sum(np.linalg.norm(a - b) for a, b in zip(pts[:-1], pts[1:]))
+    assert env.oracle_distance(start, goal) == pytest.approx(expected)
+    assert expected == pytest.approx(1.2678, abs=1e-3)
+
+
+def test_oracle_is_vectorised_and_symmetric(env):
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-0.6, 0.6, (200, 2))
+    b = rng.uniform(-0.6, 0.6, (200, 2))
+    d = env.oracle_distance(a, b)
+    assert d.shape == (200,)
+    np.testing.assert_allclose(d, env.oracle_distance(b, a))
+    assert (d >= np.linalg.norm(a - b, axis=1) - 1e-12).all()
+
+
+def test_walls_block_moves_and_robot_slides_along_them():
+    # straight into the wall y=0 (x=0.3 is wall on the right half): blocked
+    pos = np.array([0.3, 0.03])
+    assert np.allclose(move(pos, np.array([0.0, -0.05])), pos)
+    # diagonal into the wall: the vertical part is dropped, the robot slides east
+    assert np.allclose(move(pos, np.array([0.05, -0.05])), [0.35, 0.03])
+    # through the door at x in (-0.4, -0.2): allowed
+    assert np.allclose(move(np.array([-0.3, 0.02]), np.array([0.0, -0.05])), [-0.3, -0.03])
+    assert not segments_block(np.array([[-0.3, 0.02]]), np.array([[-0.3, -0.03]]), WALLS, touching=True)[0]
+
+
+def test_no_random_walk_ever_crosses_a_wall(env):
+    env.reset(seed=3)
+    rng = np.random.default_rng(3)
+    prev = env.state
+    for _ in range(3000):
+        env.step(int(rng.integers(9)))
+        cur = env.state
+        assert not segments_block(prev[None], cur[None], WALLS, touching=False)[0]
+        assert np.all(np.abs(cur) <= 0.6 + 1e-12)
+        prev = cur
+
+
+def test_seeded_determinism(env):
+    other = make_env("four_rooms")
+    o1, _ = env.reset(seed=42)
+    o2, _ = other.reset(seed=42)
+    np.testing.assert_array_equal(o1["observation"], o2["observation"])
+    actions = np.random.default_rng(0).integers(0, 9, 500)
+    for a in actions:
+        env.step(int(a))
+        other.step(int(a))
+    np.testing.assert_array_equal(env.state, other.state)
+    o3, _ = make_env("four_rooms").reset(seed=43)
+    assert not np.array_equal(o1["observation"], o3["observation"])
+
+
+def test_step_never_terminates_and_reports_success(env):
+    goal = np.array([0.4, -0.4])
+    env.reset(seed=0, options={"state": np.array([0.42, -0.41]), "goal": goal})
+    _, reward, terminated, truncated, info = env.step(0)
+    assert (terminated, truncated) == (False, False)
+    assert info["is_success"] and reward == 1.0
+    assert info["oracle_distance"] == pytest.approx(np.hypot(0.02, 0.01))
+
+
+def test_farthest_goal_reachable_within_the_evaluation_horizon(env):
+    d = env.oracle_distance(env.backward_goal, env.forward_goal)
+    assert d / 0.05 < FOUR_ROOMS_SPEC.eval_horizon / 3
+
+
+def test_render_shows_state_and_goal(env):
+    img = env.render_state(np.array([0.4, -0.4]), size=96)
+    assert img.shape == (96, 96, 3) and img.dtype == np.uint8
+    with_goal = env.render_state(np.array([0.4, -0.4]), np.array([0.25, 0.25]), size=96)
+    assert (with_goal != img).any(axis=-1).sum() > 10
+    moved = env.render_state(np.array([-0.4, 0.4]), size=96)
+    assert (moved != img).any()
+
+
+def test_unknown_env_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown env 'mars'.*four_rooms"):
+        make_env("mars")

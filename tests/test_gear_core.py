@@ -1,0 +1,196 @@
+"""The algorithm's pure parts: numbers checked by hand or in closed form."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gear_core.config import DensityConfig, ExplorationConfig, NetworkConfig, PolicyConfig, ProximityConfig, RunConfig
+from gear_core.density import TabularDensity
+from gear_core.exploration import ExplorerCarry, choose_subgoal, explore, ExplorationStats
+from gear_core.policy import GoalPolicy, train_policy
+from gear_core.proximity import ProximityModel, bradley_terry_loss, bradley_terry_prob, train_proximity
+from gear_core.relabel import hindsight_indices, relabel_batch, remove_stationary, stream_ends
+from gear_core.subgoals import sample_subgoal
+from envs import make_env
+
+
+# ---- Bradley-Terry --------------------------------------------------------------------
+def test_bradley_terry_probability_in_closed_form():
+    d_i, d_j = torch.tensor([0.3, 2.0]), torch.tensor([1.5, 2.0])
+    p = bradley_terry_prob(d_i, d_j)
+    expected = math.exp(-0.3) / (math.exp(-0.3) + math.exp(-1.5))
+    assert p[0].item() == pytest.approx(expected, rel=1e-6)
+    assert p[1].item() == pytest.approx(0.5)
+    loss = bradley_terry_loss(d_i[:1], d_j[:1], torch.tensor([1.0]))
+    assert loss.item() == pytest.approx(-math.log(expected), rel=1e-6)
+
+
+def test_proximity_learns_oracle_order_from_comparisons():
+    env = make_env("four_rooms")
+    rng = np.random.default_rng(0)
+    n = 1500
+    s_i, s_j = rng.uniform(-0.6, 0.6, (n, 2)), rng.uniform(-0.6, 0.6, (n, 2))
+    g = np.tile(env.forward_goal, (n, 1))
+    y = (env.oracle_distance(s_i, g) < env.oracle_distance(s_j, g)).astype(float)
+    cfg = ProximityConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), steps=600)
+    model = ProximityModel(env.spec_.low, env.spec_.high, cfg, seed=0)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    m = train_proximity(model, opt, s_i, s_j, g, y, cfg, rng)
+    assert m["proximity_heldout_accuracy"] > 0.85
+    assert m["proximity_labels"] == n
+
+
+# ---- tabular density ----------------------------------------------------------------------
+def test_tabular_density_counts_by_hand():
+    # 1-d states in [0, 1) with 4 cells; one stream of 3 steps: cells 0 -> 1 -> 2 -> 3
+    dens = TabularDensity(np.array([0.0]), np.array([1.0]), (4,))
+    states = np.array([[0.1], [0.3], [0.6]])
+    next_states = np.array([[0.3], [0.6], [0.9]])
+    added = dens.add_streams(states, next_states, np.zeros(3, dtype=int), window=2)
+    # window 2: (t1, t2) in {(0,0), (0,1), (1,1), (1,2), (2,2)}
+    assert added == 5
+    expected = {(0, 1): 1, (0, 2): 1, (1, 2): 1, (1, 3): 1, (2, 3): 1}
+    for (a, b), c in expected.items():
+        assert dens.count(np.array([[a / 4 + 0.01]]), np.array([[b / 4 + 0.01]]))[0] == c
+    assert dens.count(np.array([[0.01]]), np.array([[0.76]]))[0] == 0  # (0, 3) beyond the window
+    # a second stream adds to the same table; streams never pair across each other
+    dens.add_streams(np.array([[0.1], [0.9]]), np.array([[0.3], [0.1]]), np.array([5, 6]), window=3)
+    assert dens.count(np.array([[0.1]]), np.array([[0.3]]))[0] == 2
+    assert dens.count(np.array([[0.1]]), np.array([[0.1]]))[0] == 0
+    assert dens.total_pairs == 7
+
+
+def test_density_reachable_threshold_and_roundtrip():
+    dens = TabularDensity(np.array([0.0, 0.0]), np.array([1.0, 1.0]), (2, 2))
+    dens.add_pairs(dens.pair_keys(np.array([[0.1, 0.1]] * 5), np.array([[0.9, 0.9]] * 5)))
+    dens.add_pairs(dens.pair_keys(np.array([[0.1, 0.1]] * 2), np.array([[0.9, 0.1]] * 2)))
+    cand = np.array([[0.9, 0.9], [0.9, 0.1], [0.1, 0.9]])
+    np.testing.assert_array_equal(dens.reachable(np.array([0.2, 0.2]), cand, 5), [True, False, False])
+    again = TabularDensity.from_arrays(dens.to_arrays())
+    np.testing.assert_array_equal(again.count(np.array([0.2, 0.2]), cand), [5, 2, 0])
+
+
+# ---- hindsight relabelling ------------------------------------------------------------------
+def test_relabelled_goal_never_precedes_its_step_nor_leaves_its_stream():
+    rng = np.random.default_rng(1)
+    streams = np.repeat([3, 4, 9], [7, 1, 12])
+    ends = stream_ends(streams)
+    np.testing.assert_array_equal(ends[:8], [6] * 7 + [7])
+    t1, t2 = hindsight_indices(ends, window=5, batch=20000, rng=rng)
+    assert (t2 >= t1).all()
+    assert (t2 - t1 < 5).all()
+    assert (streams[t1] == streams[t2]).all()
+    assert set(np.unique(t2 - t1)) == {0, 1, 2, 3, 4}
+
+
+def test_relabel_batch_pairs_each_action_with_a_later_achieved_state():
+    rng = np.random.default_rng(0)
+    states = np.arange(10, dtype=float)[:, None]
+    next_states = states + 1
+    actions = np.arange(10) * 10
+    s, g, a = relabel_batch(states, actions, next_states, stream_ends(np.zeros(10)), 4, 500, rng)
+    assert (g[:, 0] >= s[:, 0] + 1).all() and (g[:, 0] <= s[:, 0] + 4).all()
+    np.testing.assert_array_equal(a, s[:, 0] * 10)
+
+
+def test_remove_stationary_drops_steps_that_did_not_move():
+    s = np.array([[0, 0], [0, 0], [0.05, 0]])
+    ns = np.array([[0, 0], [0.05, 0], [0.05, 0]])
+    np.testing.assert_array_equal(remove_stationary(s, ns), [False, True, False])
+
+
+def test_gcsl_policy_learns_a_deterministic_mapping():
+    env = make_env("four_rooms")
+    rng = np.random.default_rng(0)
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=300, relabel_window=1)
+    states = rng.uniform(-0.5, 0.5, (2000, 2))
+    actions = np.where(states[:, 0] > 0, 1, 5)  # east on the right, west on the left
+    next_states = states + np.where(actions[:, None] == 1, [0.05, 0], [-0.05, 0])
+    pol = GoalPolicy(env.spec_.low, env.spec_.high, 9, cfg, seed=0)
+    opt = torch.optim.Adam(pol.parameters(), lr=1e-3)
+    m = train_policy(pol, opt, states, actions, next_states, np.arange(2000), cfg, rng)
+    assert m["policy_accuracy"] > 0.95
+    assert (pol.act(states[:200], next_states[:200], rng) == actions[:200]).mean() > 0.95
+
+
+# ---- sub-goal selection ---------------------------------------------------------------------
+def test_sample_subgoal_never_returns_an_unreachable_candidate():
+    rng = np.random.default_rng(0)
+    d = np.array([0.0, 5.0, 0.1, 9.0])  # the closest candidates are not reachable
+    reachable = np.array([False, True, False, True])
+    picks = {sample_subgoal(d, reachable, 1.0, rng) for _ in range(500)}
+    assert picks == {1, 3}
+
+
+def test_sample_subgoal_follows_softmax_of_negative_distance():
+    rng = np.random.default_rng(0)
+    d = np.array([0.0, 1.0])
+    picks = np.array([sample_subgoal(d, None, 1.0, rng) for _ in range(20000)])
+    assert (picks == 0).mean() == pytest.approx(1 / (1 + math.exp(-1)), abs=0.01)
+
+
+def test_sample_subgoal_returns_none_when_nothing_is_reachable():
+    assert sample_subgoal(np.array([0.1, 0.2]), np.array([False, False]), 1.0, np.random.default_rng(0)) is None
+
+
+class _ConstDistance:
+    def distance(self, states, goals):
+        return np.zeros(len(np.atleast_2d(states)))
+
+
+class _NothingReachable:
+    def reachable(self, state, candidates, threshold):
+        return np.zeros(len(candidates), dtype=bool)
+
+
+class _AlwaysNoop:
+    def act(self, states, goals, rng, temperature=0.0):
+        return np.zeros(len(np.atleast_2d(states)), dtype=int)
+
+
+def test_exploration_falls_back_to_random_when_nothing_is_reachable():
+    env = make_env("four_rooms")
+    env.reset(seed=0)
+    cfg = ExplorationConfig(random_steps=20, epsilon=0.0)
+    stats = ExplorationStats()
+    cands = np.random.default_rng(0).uniform(-0.6, 0.6, (50, 2))
+    assert choose_subgoal("gear", env.state, env.forward_goal, cands, _ConstDistance(), _NothingReachable(), 5.0,
+                          cfg, np.random.default_rng(0), stats) is None
+    assert stats.no_reachable == 1 and stats.candidates_reachable == 0
+    # in the loop: the policy only ever says no-op, so every step that moved was random
+    out, carry, st = explore(env, 200, "gear", _AlwaysNoop(), _ConstDistance(), _NothingReachable(), 5.0, cands,
+                             cfg, np.random.default_rng(0), ExplorerCarry())
+    assert len(out["action"]) > 100 and out["random"].all()
+    assert st.no_reachable >= 1
+
+
+def test_exploration_alternates_goals_and_stops_trigger_random_steps():
+    env = make_env("four_rooms")
+    env.reset(seed=0)
+    cfg = ExplorationConfig(random_steps=20, epsilon=0.0)
+    out, carry, st = explore(env, 200, "gcsl", _AlwaysNoop(), None, None, 5.0, None, cfg,
+                             np.random.default_rng(0), ExplorerCarry())
+    assert carry.episode == 4 and carry.direction == 0  # 4 episodes of 50 steps: F, B, F, B
+    assert set(out["direction"]) <= {0, 1}
+    assert st.stops >= 4  # the no-op policy "stops" after stop_window steps each time
+    assert st.steps_taken == 200 and st.steps_stored == len(out["action"]) < 200
+
+
+# ---- configuration -------------------------------------------------------------------------
+@pytest.mark.parametrize("kwargs, message", [
+    ({"method": "sac"}, "unknown method 'sac'; accepted: gear, huge, gcsl"),
+    ({"labeler": "crowd"}, "unknown labeler 'crowd'; accepted: oracle, web, mturk"),
+    ({"steps": -5}, "steps .* must be a positive integer, got -5"),
+    ({"oracle_noise": 0.9}, "oracle_noise must be in"),
+])
+def test_bad_config_is_a_clear_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RunConfig(**kwargs)
+
+
+def test_config_roundtrips_through_a_dict():
+    c = RunConfig(method="huge", steps=1234, policy=PolicyConfig(updates_per_round=7), density=DensityConfig(threshold=3))
+    assert RunConfig.from_dict(c.to_dict()) == c
+    assert c.to_params()["policy.updates_per_round"] == "7"
