@@ -68,10 +68,11 @@ def store_image(store: BlobStore, run_id: str, env, state, goal=None, kind: str 
     state = np.asarray(state, dtype=np.float64)
     goal_arr = None if goal is None else np.asarray(goal, dtype=np.float64)
     key = image_key(run_id, kind, state, goal_arr, size)
-    if not store.exists(key):
-        store.put_bytes(sidecar_key(key), json.dumps({
-            "kind": kind, "state": state.tolist(), "goal": None if goal_arr is None else goal_arr.tolist()}).encode())
-        store.put_bytes(key, encode_png(env.render_state(state, goal_arr, size=size)))
+    # Content-addressed: writing again puts the same bytes, so no existence check (one
+    # round trip fewer per image on S3). The sidecar goes first: a PNG never lacks one.
+    store.put_bytes(sidecar_key(key), json.dumps({
+        "kind": kind, "state": state.tolist(), "goal": None if goal_arr is None else goal_arr.tolist()}).encode())
+    store.put_bytes(key, encode_png(env.render_state(state, goal_arr, size=size)))
     return key
 
 

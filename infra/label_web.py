@@ -23,6 +23,7 @@ import hmac
 import json
 import logging
 import re
+import socket
 import threading
 import time
 import uuid
@@ -178,6 +179,10 @@ def clean_annotator(name: str | None) -> str:
 
 class _Handler(BaseHTTPRequestHandler):
     server_version = "GEARLabels/1.0"
+
+    def setup(self) -> None:
+        super().setup()  # answer in one segment: no Nagle / delayed-ACK stall per call
+        self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def log_message(self, format: str, *args) -> None:  # the URL carries the token: never log it
         log.debug("label-web %s", self.path.split("?", 1)[0])

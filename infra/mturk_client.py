@@ -21,7 +21,7 @@ Layout under ``runs/<run_id>/mturk/``::
 
     batches/<request_id>.json   the HITs a request was cut into (questions, controls)
     hits/<hit_key>.json         the MTurk HIT id of each created HIT
-    reviews/<hit id>-<n>.json   verdicts: worker, decision, feedback, counts, problems
+    reviews/<uuid>.json         verdicts of one harvest: worker, decision, feedback, counts, problems
     done/<hit id>               a HIT fully reviewed and closed
     workers.parquet             per-worker statistics, rewritten by each harvest
 
@@ -85,7 +85,8 @@ class MTurkConfig:
         assignments; 0 never blocks.
     control_margin / control_ratio: a control pair is clear-cut when the oracle distances
         differ by at least the margin and the nearer is at most ratio x the farther.
-    image_size: pixels of each rendered image; url_expiry_s: presigned URL lifetime.
+    image_size: pixels of each rendered image; url_expiry_s: presigned URL lifetime (at
+        least lifetime_s + assignment_duration_s, at most 7 days, S3's limit).
     delete_done_hits: DeleteHIT once every assignment of a HIT has been reviewed.
     """
 
@@ -136,6 +137,10 @@ class MTurkConfig:
                 raise ValueError(f"{name} must be between 30 and 31536000 seconds, got {getattr(self, name)}")
         if not 0 <= self.auto_approval_delay_s <= 2592000:
             raise ValueError(f"auto_approval_delay_s must be in [0, 2592000], got {self.auto_approval_delay_s}")
+        if not self.lifetime_s + self.assignment_duration_s <= self.url_expiry_s <= 7 * 24 * 3600:
+            raise ValueError(f"url_expiry_s {self.url_expiry_s} is not accepted: images must stay reachable at least "
+                             f"lifetime_s + assignment_duration_s ({self.lifetime_s + self.assignment_duration_s} s) "
+                             "and presigned URLs last at most 604800 s (7 days)")
         if self.on_fail not in ("reject", "approve"):
             raise ValueError(f"on_fail {self.on_fail!r} is not accepted; accepted: 'reject', 'approve'")
         if self.block_after_rejections < 0:
@@ -310,7 +315,7 @@ class MTurkRequester:
                                   "right_state": s_j if left == "i" else s_i})
             order = rng.permutation(len(questions))
             questions = [dict(questions[o], qid=f"q{n:02d}") for n, o in enumerate(order)]
-            hit_key = hashlib.sha1(f"{run.run_id}/{request_id}/{k}".encode()).hexdigest()[:32]
+            hit_key = hashlib.sha1(f"{run.store.url}|{run.run_id}|{request_id}|{k}".encode()).hexdigest()[:32]
             hits.append({"hit_key": hit_key, "request_id": request_id, "index": k, "questions": questions})
         return {"request_id": request_id, "run_id": run.run_id, "hits": hits}
 
@@ -355,13 +360,18 @@ class MTurkRequester:
 
     # ---- harvest ----
     def harvest(self, run: RunStore) -> HarvestReport:
-        """Bring in what has arrived; see the module docstring. Never blocks on workers."""
+        """Bring in what has arrived; see the module docstring. Never blocks on workers.
+
+        Three phases, so that a crash at any point loses nothing: (1) list and review every
+        new assignment of every open HIT; (2) store the accepted answers as one label shard,
+        then the verdicts; (3) approve / reject on MTurk. A rerun after a crash in (3)
+        finds the verdicts and the labels stored and only repeats the missing calls."""
         report = HarvestReport(source="mturk")
-        batches = {b["request_id"]: b for b in self._read_json_dir(run, "batches")}
-        manifests = {h["hit_key"]: h for b in batches.values() for h in b["hits"]}
+        manifests = {h["hit_key"]: h for b in self._read_json_dir(run, "batches") for h in b["hits"]}
         reviews = self.read_reviews(run)
         known = {r["assignment_id"]: r for r in reviews.to_dict("records")} if len(reviews) else {}
         done = {k.rsplit("/", 1)[1] for k in run.store.list(self._key(run, "done") + "/")}
+        open_hits, fresh, labels = [], [], []
         for record in self.created_hits(run):
             if record["hit_id"] in done:
                 continue
@@ -369,7 +379,24 @@ class MTurkRequester:
             if manifest is None:
                 report.notes.append(f"HIT {record['hit_id']}: no batch manifest found; skipped")
                 continue
-            self._harvest_hit(run, record, manifest, known, report)
+            listed = self._review_hit(run, record, manifest, known, fresh, labels, report)
+            if listed is not None:
+                open_hits.append(listed)
+        if labels:  # labels first: an approval is never made for an answer not yet stored
+            run.write_labels(f"mturk-{uuid.uuid4().hex}", pd.DataFrame(labels))
+            report.new_labels = len(labels)
+        if fresh:
+            run.store.put_bytes(self._key(run, "reviews", f"{uuid.uuid4().hex}.json"),
+                                json.dumps({"reviews": fresh}).encode())
+        for r in fresh:
+            known[r["assignment_id"]] = r
+            if r["problems"] or r["reason"]:
+                report.notes.append(f"assignment {r['assignment_id']}: {r['reason']} {r['problems']}".strip())
+        report.annotators = {r["worker_id"] for r in fresh if r["decision"] == "accept"}
+        report.accepted_assignments = sum(r["decision"] == "accept" for r in fresh)
+        report.rejected_assignments = sum(r["decision"] in ("reject", "duplicate") for r in fresh)
+        for hit, assignments in open_hits:
+            self._settle_hit(run, hit, assignments, known, report)
         self._block_repeat_offenders(run, report)
         self.write_worker_stats(run)
         report.spent_usd = self.costs(run)["spent_usd"]
@@ -388,7 +415,9 @@ class MTurkRequester:
             if not token:
                 return out
 
-    def _harvest_hit(self, run: RunStore, record: dict, manifest: dict, known: dict, report: HarvestReport) -> None:
+    def _review_hit(self, run: RunStore, record: dict, manifest: dict, known: dict, fresh: list, labels: list,
+                    report: HarvestReport):
+        """Review the HIT's new assignments into ``fresh`` / ``labels``; returns (HIT, assignments)."""
         from botocore.exceptions import BotoCoreError, ClientError
 
         hit_id = record["hit_id"]
@@ -397,59 +426,52 @@ class MTurkRequester:
             assignments = self._list_assignments(hit_id)
         except (ClientError, BotoCoreError) as exc:
             report.notes.append(f"HIT {hit_id}: could not be listed ({clean_text(exc, 200)}); will retry next harvest")
-            return
+            return None
         questions = manifest["questions"]
         qids = {q["qid"] for q in questions}
-        counted = {(r["hit_id"], r["worker_id"]) for r in known.values()}
-        fresh_reviews, labels = [], []
+        seen_workers = {(r["hit_id"], r["worker_id"]) for r in known.values()}
         for a in sorted(assignments, key=lambda a: (a.get("SubmitTime") or 0, a.get("AssignmentId", ""))):
             aid = a.get("AssignmentId", "")
             if aid in known:
                 continue
+            worker = clean_text(a.get("WorkerId", ""), 64)
             parsed = parse_answers(a.get("Answer"), qids)
             review = review_assignment(parsed, questions, self.config.rules)
-            decision = self._decide(review, a, (hit_id, a.get("WorkerId")) in counted)
-            problems = list(parsed.problems) + _timing_problems(a, hit)
-            counted.add((hit_id, a.get("WorkerId")))
+            decision = self._decide(review, a, (hit_id, worker) in seen_workers)
+            seen_workers.add((hit_id, worker))
             if decision == "accept":
                 labels.extend(self._labels(run, manifest, a, parsed))
             feedback = review.feedback if decision != "duplicate" else (
                 "This HIT was already submitted by you in another assignment; only the first submission counts.")
-            fresh_reviews.append({
-                "assignment_id": aid, "hit_id": hit_id, "worker_id": clean_text(a.get("WorkerId", ""), 64),
+            fresh.append({
+                "assignment_id": aid, "hit_id": hit_id, "worker_id": worker,
                 "decision": decision, "feedback": feedback, "reason": parsed.reason or "",
-                "problems": problems, "comment": parsed.free_text.get("comment", ""), "answered": review.answered,
+                "problems": list(parsed.problems) + _timing_problems(a, hit),
+                "comment": parsed.free_text.get("comment", ""), "answered": review.answered,
                 "missing": review.missing, "control_correct": review.control_correct,
                 "control_wrong": review.control_wrong, "control_unknown": review.control_unknown,
                 "control_total": sum(q["kind"] == "control" for q in questions), "reward": record["reward"],
                 "status_seen": a.get("AssignmentStatus", ""),
             })
-        if labels:  # labels first: an approval is never made for an answer not yet stored
-            run.write_labels(f"mturk-{hit_id}-{uuid.uuid4().hex[:8]}", pd.DataFrame(labels))
-            report.new_labels += len(labels)
-        if fresh_reviews:
-            run.store.put_bytes(self._key(run, "reviews", f"{hit_id}-{uuid.uuid4().hex[:8]}.json"),
-                                json.dumps({"reviews": fresh_reviews}).encode())
-            for r in fresh_reviews:
-                known[r["assignment_id"]] = r
-                if r["problems"] or r["reason"]:
-                    report.notes.append(f"assignment {r['assignment_id']}: {r['reason'] or ''} {r['problems']}".strip())
+            known[aid] = fresh[-1]  # a repeat of this id later in the listing is skipped
+        return hit, assignments
+
+    def _settle_hit(self, run: RunStore, hit: dict, assignments: list[dict], known: dict,
+                    report: HarvestReport) -> None:
+        from botocore.exceptions import ClientError
+
         all_settled = True
         for a in assignments:
             r = known[a.get("AssignmentId", "")]
             if a.get("AssignmentStatus") == "Submitted":
                 all_settled &= self._act(r)
-            if r["decision"] == "accept":
-                report.annotators.add(r["worker_id"])
-        report.accepted_assignments += sum(r["decision"] == "accept" for r in fresh_reviews)
-        report.rejected_assignments += sum(r["decision"] in ("reject", "duplicate") for r in fresh_reviews)
         if all_settled and hit.get("HITStatus") == "Reviewable":
             if self.config.delete_done_hits:
                 try:
-                    self.client.delete_hit(HITId=hit_id)
+                    self.client.delete_hit(HITId=hit["HITId"])
                 except ClientError as exc:
-                    report.notes.append(f"HIT {hit_id}: DeleteHIT failed ({clean_text(exc, 200)})")
-            run.store.put_bytes(self._key(run, "done", hit_id), b"")
+                    report.notes.append(f"HIT {hit['HITId']}: DeleteHIT failed ({clean_text(exc, 200)})")
+            run.store.put_bytes(self._key(run, "done", hit["HITId"]), b"")
 
     def _decide(self, review: Review, assignment: dict, duplicate: bool) -> str:
         if duplicate:

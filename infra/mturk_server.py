@@ -30,6 +30,7 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import socket
 import threading
 import time
 import uuid
@@ -456,6 +457,10 @@ def _page(items: list, req: dict) -> tuple[list, str | None]:
 class _Handler(BaseHTTPRequestHandler):
     server_version = "LocalMTurk/1.0"
     protocol_version = "HTTP/1.1"
+
+    def setup(self) -> None:
+        super().setup()  # answer in one segment: no Nagle / delayed-ACK stall per call
+        self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def log_message(self, format: str, *args) -> None:  # no headers, no bodies
         log.debug("mturk-server %s", args[0] if args else "")

@@ -74,6 +74,7 @@ class StoreEyes:
         self.store = store
         self.fetch = fetch
         self.fetched = 0
+        self._seen: dict[str, np.ndarray] = {}
 
     def __call__(self, url: str) -> np.ndarray:
         if self.fetch:
@@ -81,7 +82,10 @@ class StoreEyes:
                 if not resp.read(8).startswith(b"\x89PNG"):
                     raise ValueError(f"image at {url[:80]} is not a PNG")
             self.fetched += 1
-        return np.asarray(read_sidecar(self.store, image_key_from_url(url))["state"], dtype=np.float64)
+        key = image_key_from_url(url)
+        if key not in self._seen:  # keys are content hashes: what they show never changes
+            self._seen[key] = np.asarray(read_sidecar(self.store, key)["state"], dtype=np.float64)
+        return self._seen[key]
 
 
 class SimulatedWorker:
