@@ -70,8 +70,11 @@ LOCOBOT_SPEC = EnvSpec(
 
 
 def wrap_theta(theta: np.ndarray | float) -> np.ndarray:
-    """Heading in units of pi wrapped to (-1, 1]."""
-    return -np.mod(1.0 - np.asarray(theta, dtype=np.float64), 2.0) + 1.0
+    """Heading in units of pi wrapped to (-1, 1]; values already in range are returned
+    unchanged (bit for bit), so a stored state round-trips exactly."""
+    theta = np.asarray(theta, dtype=np.float64)
+    wrapped = 1.0 - np.mod(1.0 - theta, 2.0)
+    return np.where((theta > -1.0) & (theta <= 1.0), theta, wrapped)
 
 
 def obstacle_boxes(model: mujoco.MjModel) -> np.ndarray:

@@ -37,7 +37,7 @@
     <geom name="furn_counter" class="obstacle" pos="1.9 1.65 0.3" size="1.1 0.35 0.3" rgba="0.70 0.70 0.66 1"/>
 
     <camera name="top" pos="0 0 6" xyaxes="1 0 0 0 1 0" fovy="55.4"/>
-    <camera name="overhead" pos="0 0 6" xyaxes="1 0 0 0 1 0" fovy="43"/>
+    <camera name="overhead" pos="0 0 6" xyaxes="1 0 0 0 1 0" fovy="48"/>
 
     <body name="robot" pos="0 0 0">
       <joint name="robot_x" type="slide" axis="1 0 0"/>

@@ -30,16 +30,16 @@
 
     <body name="puck" pos="0 0 0">
       <joint name="puck_x" type="slide" axis="1 0 0" limited="true" range="-0.265 0.265"
-             damping="4" frictionloss="0.2"/>
+             damping="0.5" frictionloss="0.05"/>
       <joint name="puck_y" type="slide" axis="0 1 0" limited="true" range="0.485 0.715"
-             damping="4" frictionloss="0.2"/>
+             damping="0.5" frictionloss="0.05"/>
       <geom name="puck" type="cylinder" size="0.02 0.015" pos="0 0 0.015" mass="0.2"
-            contype="3" conaffinity="3" condim="3" friction="0.1 0.005 0.0001" material="puck_red"/>
+            contype="3" conaffinity="3" condim="3" friction="0.1 0.005 0.0001" solref="0.005 1" material="puck_red"/>
     </body>
 
     <body name="hand" mocap="true" pos="0 0 0">
       <geom name="finger" type="cylinder" size="0.015 0.03" pos="0 0 0.03" contype="2" conaffinity="2"
-            condim="3" friction="0.1 0.005 0.0001" rgba="0.2 0.35 0.9 1"/>
+            condim="3" friction="0.1 0.005 0.0001" solref="0.005 1" rgba="0.2 0.35 0.9 1"/>
     </body>
 
     <body name="ghost_puck" mocap="true" pos="0 0 -1">

@@ -1,0 +1,337 @@
+"""The MuJoCo benchmarks: API conformance, exact state handling, physics and oracles."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from envs import available_envs, make_env
+from envs.kitchen import EE_HIGH, JOINT_RANGE, START_EE, KitchenEnv, hook_point, kitchen_oracle
+from envs.locobot import FORWARD, NOOP, ROTATE_CCW, ROTATE_CW, ROBOT_RADIUS, LocobotEnv, wrap_theta
+from envs.occupancy import OccupancyGrid, distance_field, segments_hit_boxes
+from envs.pusher import PusherEnv, pusher_oracle
+
+ENV_CLASSES = {"locobot": LocobotEnv, "pusher": PusherEnv, "kitchen": KitchenEnv}
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {name: cls() for name, cls in ENV_CLASSES.items()}
+
+
+def test_registry_lists_the_mujoco_envs():
+    assert {"four_rooms", "locobot", "pusher", "kitchen"} <= set(available_envs())
+    assert isinstance(make_env("pusher"), PusherEnv)
+
+
+# ---- API conformance, shared by the three envs -------------------------------------------
+@pytest.mark.parametrize("name", sorted(ENV_CLASSES))
+def test_check_env(envs, name):
+    check_env(envs[name], skip_render_check=True)
+
+
+@pytest.mark.parametrize("name", sorted(ENV_CLASSES))
+def test_render_state_shape_and_goal_changes_image(envs, name):
+    env = envs[name]
+    s = env.backward_goal
+    plain = env.render_state(s, None, size=64)
+    with_goal = env.render_state(s, env.forward_goal, size=64)
+    assert plain.shape == (64, 64, 3) and plain.dtype == np.uint8
+    assert with_goal.shape == (64, 64, 3) and with_goal.dtype == np.uint8
+    assert np.abs(plain.astype(int) - with_goal.astype(int)).sum() > 64 * 3  # the goal ghost shows
+    # rendering leaves the simulated state alone
+    env.reset(options={"state": s})
+    env.render_state(env.forward_goal, env.backward_goal, size=32)
+    np.testing.assert_array_equal(env.state, s)
+
+
+@pytest.mark.parametrize("name", sorted(ENV_CLASSES))
+def test_seeded_determinism(name):
+    actions = np.random.default_rng(7).integers(ENV_CLASSES[name].spec_.n_actions, size=60)
+    runs = []
+    for _ in range(2):
+        env = ENV_CLASSES[name]()
+        env.reset(seed=3)
+        states = [env.state]
+        for a in actions:
+            env.step(a)
+            states.append(env.state)
+        runs.append(np.array(states))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert np.abs(np.diff(runs[0], axis=0)).sum() > 0  # the actions did something
+
+
+@pytest.mark.parametrize("name", sorted(ENV_CLASSES))
+def test_set_get_state_roundtrip_and_step_is_markov(envs, name):
+    """reset(state) restores a stored state exactly, and the next step from it is the one
+    the original run took (the state is the full state)."""
+    env = envs[name]
+    rng = np.random.default_rng(11)
+    env.reset(seed=5)
+    if name == "kitchen":  # start at the handle so the random walk moves the door
+        env.reset(options={"state": np.array([0.1, EE_HIGH[1], 1.75, 0.0])})
+    for _ in range(80):
+        s = env.state
+        a = int(rng.integers(env.spec_.n_actions))
+        env.step(a)
+        nxt = env.state
+        env.reset(options={"state": s})
+        np.testing.assert_array_equal(env.state, s)
+        env.step(a)
+        np.testing.assert_array_equal(env.state, nxt)
+
+
+@pytest.mark.parametrize("name", sorted(ENV_CLASSES))
+def test_rho0_and_oracle_shapes(envs, name):
+    env = envs[name]
+    rng = np.random.default_rng(0)
+    s0 = env.sample_rho0(rng, 16)
+    assert s0.shape == (16, env.spec_.state_dim)
+    assert env.observation_space["observation"].contains(s0[0])
+    d = env.oracle_distance(s0, env.forward_goal)
+    assert d.shape == (16,) and np.all(d > 0)
+    d2 = env.oracle_distance(s0.reshape(4, 4, -1), s0[:4])
+    assert d2.shape == (4, 4)
+    assert env.oracle_distance(env.forward_goal, env.forward_goal) == pytest.approx(
+        0.05 if name == "pusher" else 0.0, abs=1e-9)
+
+
+# ---- LoCoBot ---------------------------------------------------------------------------------
+def test_locobot_forward_moves_exactly_quarter_metre_along_heading(envs):
+    env = envs["locobot"]
+    for theta in (0.0, 1.0 / 6.0, -0.5, 1.0, 0.75):
+        start = np.array([-0.3, -1.2, theta])
+        env.reset(options={"state": start})
+        env.step(FORWARD)
+        yaw = np.pi * theta
+        expected = start[:2] + 0.25 * np.array([np.cos(yaw), np.sin(yaw)])
+        np.testing.assert_allclose(env.state[:2], expected, atol=1e-12)
+        assert env.state[2] == theta
+
+
+def test_locobot_rotations_are_30_degrees_and_wrap(envs):
+    env = envs["locobot"]
+    env.reset(options={"state": np.array([2.0, -1.0, 0.0])})
+    env.step(ROTATE_CCW)
+    assert env.state[2] == pytest.approx(1.0 / 6.0, abs=1e-12)
+    env.step(ROTATE_CW)
+    env.step(ROTATE_CW)
+    assert env.state[2] == pytest.approx(-1.0 / 6.0, abs=1e-12)
+    for _ in range(11):
+        env.step(ROTATE_CCW)
+    assert env.state[2] == pytest.approx(1.0 / 6.0 * 10 - 2.0, abs=1e-9)  # wrapped past 1
+    env.reset(options={"state": np.array([2.0, -1.0, 0.0])})
+    for _ in range(12):
+        env.step(ROTATE_CCW)
+        assert -1.0 < env.state[2] <= 1.0
+    assert env.state[2] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_array_equal(env.state[:2], [2.0, -1.0])
+    env.step(NOOP)
+    np.testing.assert_array_equal(env.state[:2], [2.0, -1.0])
+    np.testing.assert_allclose(wrap_theta(np.array([1.2, -1.2, 3.0, 1.0])), [-0.8, 0.8, 1.0, 1.0])
+
+
+def test_locobot_stops_at_furniture_and_walls(envs):
+    env = envs["locobot"]
+    # facing +x towards the table, whose left face is at x = -0.2
+    env.reset(options={"state": np.array([-0.7, 0.3, 0.0])})
+    env.step(FORWARD)
+    np.testing.assert_allclose(env.state, [-0.45, 0.3, 0.0], atol=1e-12)
+    env.step(FORWARD)
+    contact_x = -0.2 - ROBOT_RADIUS
+    assert contact_x - 1e-3 <= env.state[0] <= contact_x
+    stopped = env.state
+    env.step(FORWARD)
+    np.testing.assert_array_equal(env.state, stopped)
+    assert not env.collides(stopped)
+    assert env.collides(stopped + np.array([0.002, 0.0, 0.0]))
+    # the east wall's inner face is at x = 3
+    env.reset(options={"state": np.array([2.0, -1.0, 0.0])})
+    for _ in range(5):
+        env.step(FORWARD)
+    assert 3.0 - ROBOT_RADIUS - 1e-3 <= env.state[0] <= 3.0 - ROBOT_RADIUS
+
+
+def test_locobot_random_walk_never_enters_furniture(envs):
+    env = envs["locobot"]
+    env.reset(seed=1)
+    rng = np.random.default_rng(2)
+    xy = []
+    for a in rng.choice(4, size=400, p=[0.2, 0.2, 0.55, 0.05]):
+        env.step(a)
+        assert not env.collides(env.state)
+        xy.append(env.state[:2])
+    xy = np.array(xy)
+    assert np.ptp(xy[:, 0]) > 1.0 and np.ptp(xy[:, 1]) > 0.5  # it explores
+
+
+def test_locobot_oracle_goes_around_the_couch(envs):
+    env = envs["locobot"]
+    a, b = np.array([-2.2, -0.5, 0.0]), np.array([-0.4, -0.5, 0.0])
+    straight = 1.8
+    # shortest path over (or under) the couch inflated by the robot radius:
+    # (-2.2,-0.5) -> (-1.83, 0.58) -> (-0.77, 0.58) -> (-0.4, -0.5)
+    leg = np.hypot(0.37, 1.08)
+    around = 2 * leg + 1.06
+    d = env.oracle_distance(a, b)
+    assert d > straight + 1.0
+    assert around - 0.02 <= d <= around * 1.08 + 0.05  # 8-connected grid overestimates a little
+    assert env.oracle_distance(b, a) == pytest.approx(d, abs=0.02)
+    # in line of sight the distance is the exact Euclidean one, heading ignored
+    p, q = np.array([2.0, -1.0, 0.3]), np.array([2.5, -1.6, -0.9])
+    assert env.oracle_distance(p, q) == pytest.approx(np.hypot(0.5, 0.6), abs=1e-12)
+    assert env.is_success(np.array([2.0, -1.0, 0.0]), np.array([2.2, -1.1, 1.0]))
+    assert not env.is_success(np.array([2.0, -1.0, 0.0]), np.array([2.3, -1.0, 0.0]))
+
+
+def test_locobot_oracle_many_goals_is_consistent(envs):
+    env = envs["locobot"]
+    rng = np.random.default_rng(4)
+    s = env.sample_free_states(rng, 40)
+    g = env.sample_free_states(rng, 40)
+    d = env.oracle_distance(s, g)
+    straight = np.linalg.norm(s[:, :2] - g[:, :2], axis=-1)
+    assert np.all(np.isfinite(d)) and np.all(d >= straight - 1e-12)
+    # one goal against many states gives the same numbers as pair by pair
+    one = env.oracle_distance(s, g[0])
+    np.testing.assert_allclose(one, [env.oracle_distance(x, g[0]) for x in s], atol=1e-6)
+
+
+def test_distance_field_in_closed_form():
+    free = np.ones((5, 5), dtype=bool)
+    free[1:4, 2] = False  # a wall in the middle column
+    f = distance_field(free, (2, 0), resolution=0.1)
+    assert f[2, 1] == pytest.approx(0.1)
+    assert f[0, 0] == pytest.approx(0.2)
+    # around the wall, no corner cutting: (2,0) -> (1,1) diag -> (0,1) -> (0,2) -> (0,3)
+    # -> (1,4) diag -> (2,4): 4 straight and 2 diagonal moves
+    assert f[2, 4] == pytest.approx(0.1 * (4 + 2 * np.sqrt(2)))
+    assert np.isinf(f[2, 2])
+    grid = OccupancyGrid.from_boxes((0.0, 0.0), (1.0, 1.0), 0.1, np.array([[0.5, 0.5, 0.2, 0.2]]))
+    assert grid.shape == (10, 10) and grid.free.sum() == 100 - 16
+    assert segments_hit_boxes(np.array([0.0, 0.5]), np.array([1.0, 0.5]), np.array([[0.5, 0.5, 0.2, 0.2]]))
+    assert not segments_hit_boxes(np.array([0.0, 0.9]), np.array([1.0, 0.9]), np.array([[0.5, 0.5, 0.2, 0.2]]))
+
+
+# ---- Pusher ----------------------------------------------------------------------------------
+def test_pusher_hand_moves_two_cm_and_puck_stays_without_contact(envs):
+    env = envs["pusher"]
+    start = np.array([0.2, 0.6, -0.2, 0.5])
+    env.reset(options={"state": start})
+    env.step(1)  # east
+    np.testing.assert_allclose(env.state, [0.22, 0.6, -0.2, 0.5], atol=1e-12)
+    env.step(6)  # south-west
+    np.testing.assert_allclose(env.state, [0.2, 0.58, -0.2, 0.5], atol=1e-12)
+    rng = np.random.default_rng(0)
+    for a in rng.integers(9, size=40):
+        env.step(a)
+        assert np.linalg.norm(env.state[:2] - env.state[2:]) > 0.1  # never near the puck
+    np.testing.assert_array_equal(env.state[2:], start[2:])  # the puck did not move at all
+
+
+def test_pusher_push_moves_puck_and_it_stops_when_pushing_stops(envs):
+    env = envs["pusher"]
+    env.reset(options={"state": np.array([-0.15, 0.45, -0.15, 0.55])})
+    for _ in range(8):
+        env.step(3)  # north
+    s = env.state
+    np.testing.assert_allclose(s[:2], [-0.15, 0.61], atol=1e-12)
+    assert 0.62 < s[3] < 0.66 and abs(s[2] + 0.15) < 1e-3  # pushed about 0.09 straight up
+    assert s[3] - s[1] == pytest.approx(0.035, abs=0.005)  # finger and puck in contact
+    env.step(0)
+    np.testing.assert_array_equal(env.state, s)  # no-op: nothing slides on
+    env.step(1)  # east is blocked by the wall (x -0.125..-0.075, y up to 0.65)
+    np.testing.assert_array_equal(env.state, s)
+
+
+def test_pusher_random_policy_explores_and_stays_in_bounds(envs):
+    env = envs["pusher"]
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    states = []
+    for a in rng.integers(9, size=1500):
+        env.step(a)
+        states.append(env.state)
+    states = np.array(states)
+    assert np.all(states >= env.spec_.low - 1e-12) and np.all(states <= env.spec_.high + 1e-12)
+    assert np.ptp(states[:, 0]) > 0.4 and np.ptp(states[:, 1]) > 0.25  # the hand roams, over the wall
+    assert np.ptp(states[:, 2:], axis=0).max() > 0.03  # and pushes the puck around
+
+
+def test_pusher_oracle_and_success_in_closed_form(envs):
+    env = envs["pusher"]
+    s = np.array([0.0, 0.6, 0.1, 0.6])
+    g = np.array([0.3, 0.5, 0.1, 0.7])
+    assert pusher_oracle(s, g) == pytest.approx(0.1 + 0.1)
+    s_touch = np.array([0.08, 0.6, 0.1, 0.6])
+    assert env.oracle_distance(s_touch, g) == pytest.approx(0.05 + 0.1)  # finger term floored at 0.05
+    assert env.is_success(np.array([0.3, 0.7, 0.1, 0.66]), g)  # puck 0.04 away; hand ignored
+    assert not env.is_success(np.array([0.1, 0.7, 0.1, 0.64]), g)
+    env.reset(options={"state": np.array([0.1, 0.6, 0.15, 0.68]), "goal": env.forward_goal})
+    assert env._info()["is_success"] is True
+
+
+# ---- Kitchen ---------------------------------------------------------------------------------
+def _hook_and_pull(env: KitchenEnv, n_pull: int) -> list[np.ndarray]:
+    env.reset(options={"state": env.backward_goal})
+    for a in [6] * 4 + [3] * 8 + [2] * 8:  # down, towards the door, behind the handle
+        env.step(a)
+    states = [env.state]
+    for _ in range(n_pull):  # pull along the door's arc, staying behind the handle
+        s = env.state
+        env.step(2 if s[0] > hook_point(s[3])[0] + 0.0125 else 4)
+        states.append(env.state)
+    return states
+
+
+def test_kitchen_door_moves_only_when_the_handle_is_pulled(envs):
+    env = envs["kitchen"]
+    env.reset(options={"state": env.backward_goal})
+    rng = np.random.default_rng(0)
+    for a in rng.integers(7, size=150):
+        if env.state[1] + (a == 3) * 0.025 > 0.55:  # keep well away from the door
+            a = 4
+        env.step(a)
+        assert env.state[3] == 0.0
+    states = np.array(_hook_and_pull(env, 20))
+    np.testing.assert_allclose(states[0], [0.1, EE_HIGH[1], 1.75, 0.0], atol=1e-12)
+    assert states[-1, 3] < -0.7  # opened by pulling
+    assert np.all(np.diff(states[:, 3]) <= 1e-9)  # pulling never closes it
+    assert np.any(env.is_success(states, env.forward_goal))
+
+
+def test_kitchen_pushing_the_door_closes_it(envs):
+    env = envs["kitchen"]
+    env.reset(options={"state": np.array([-0.225, 0.439, 1.75, -0.8])})
+    for _ in range(10):
+        env.step(1)  # +x against the outer face of the open door
+    assert -0.55 < env.state[3] < -0.45
+
+
+def test_kitchen_joint_stays_in_range_over_random_actions(envs):
+    env = envs["kitchen"]
+    for door, seed in ((0.0, 0), (-1.0, 0), (-2.05, 1)):
+        env.reset(options={"state": np.array([0.1, EE_HIGH[1], 1.75, door])})
+        rng = np.random.default_rng(seed)
+        angles = []
+        for a in rng.integers(7, size=300):
+            env.step(a)
+            angles.append(env.state[3])
+            assert JOINT_RANGE[0] <= env.state[3] <= JOINT_RANGE[1]
+            assert env.observation_space["observation"].contains(env.state)
+        if door > -2.0:
+            assert np.ptp(angles) > 0.05  # the random walk did push the door around
+
+
+def test_kitchen_oracle_in_closed_form():
+    np.testing.assert_allclose(hook_point(0.0), [0.1, EE_HIGH[1], 1.75], atol=1e-12)
+    goal = np.array([0.0, 0.4, 1.75, -0.75])
+    near = np.array([0.0, 0.5, 1.75, -0.70])
+    assert kitchen_oracle(near, goal) == pytest.approx(0.1 + 0.05)
+    far = np.array([*START_EE, 0.0])
+    expected = np.linalg.norm(START_EE - hook_point(0.0)) + 1.0 + 0.75
+    assert kitchen_oracle(far, goal) == pytest.approx(expected)
+    assert kitchen_oracle(np.stack([near, far]), goal).shape == (2,)
