@@ -74,4 +74,7 @@ def _orthogonal(layer: nn.Linear, gen: torch.Generator, gain: float) -> None:
 
 
 def as_tensor(x: np.ndarray) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x), dtype=torch.float32)
+    a = np.asarray(x, dtype=np.float32)
+    if not a.flags.writeable:
+        a = a.copy()
+    return torch.from_numpy(a)

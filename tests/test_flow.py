@@ -1,0 +1,140 @@
+"""The whole pipeline under Prefect's test harness, tracked in a real MLflow store."""
+
+import glob
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from flows.cli import main as cli_main
+from flows.gear_flow import gear_run_flow
+from infra.checkpoints import policy_from_bytes
+from infra.tracking import client_for, download_bytes
+
+TINY = {
+    "round_steps": 400,
+    "warmup_steps": 400,
+    "labels_per_round": 40,
+    "eval_every_rounds": 2,
+    "eval_episodes": 3,
+    "policy.updates_per_round": 20,
+    "policy.network": {"hidden": (32, 32), "fourier_scale": 4},
+    "proximity.steps": 20,
+    "proximity.network": {"hidden": (32, 32), "fourier_scale": 4},
+    "exploration.n_candidates": 100,
+}
+
+
+def _overrides():
+    from gear_core.config import NetworkConfig
+
+    out = dict(TINY)
+    out["policy.network"] = NetworkConfig(**TINY["policy.network"])
+    out["proximity.network"] = NetworkConfig(**TINY["proximity.network"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_run(prefect_harness, tmp_path_factory):
+    data_dir = str(tmp_path_factory.mktemp("gear-data"))
+    state = gear_run_flow(steps=1200, seed=3, data_dir=data_dir, run_id="tiny", overrides=_overrides(),
+                          return_state=True)
+    return data_dir, state
+
+
+def test_shards_are_written_and_readable_with_pandas(tiny_run):
+    data_dir, _ = tiny_run
+    files = sorted(glob.glob(os.path.join(data_dir, "runs", "tiny", "trajectories", "*.parquet")))
+    assert [os.path.basename(f) for f in files] == [f"shard-{i:06d}.parquet" for i in range(3)]
+    df = pd.concat([pd.read_parquet(f) for f in files])
+    assert {"obs_0", "obs_1", "next_obs_0", "action", "goal_0", "subgoal_0", "random_exploration",
+            "episode", "step", "direction", "oracle_distance"} <= set(df.columns)
+    assert df["action"].between(0, 8).all()
+    # stationary steps are not stored: every row moved the robot
+    moved = np.hypot(df["next_obs_0"] - df["obs_0"], df["next_obs_1"] - df["obs_1"])
+    assert (moved > 0).all()
+    # reset-free: each shard starts where the previous one ended
+    first = [pd.read_parquet(f).iloc[0] for f in files]
+    last = [pd.read_parquet(f).iloc[-1] for f in files]
+    for prev, nxt in zip(last[:-1], first[1:]):
+        assert np.hypot(nxt["obs_0"] - prev["next_obs_0"], nxt["obs_1"] - prev["next_obs_1"]) <= 0.0708
+
+
+def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
+    data_dir, state = tiny_run
+    summary = state.result()
+    client = client_for(summary["tracking_uri"])
+    run = client.get_run(summary["mlflow_run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["method"] == "gear" and run.data.params["policy.updates_per_round"] == "20"
+    hist = client.get_metric_history(run.info.run_id, "eval_success_rate")
+    assert [m.step for m in hist] == [400, 1200]  # rounds 0 and 2, step = env steps
+    assert all(0.0 <= m.value <= 1.0 for m in hist)
+    for key in ("labels_total", "policy_loss", "proximity_heldout_accuracy", "fraction_candidates_reachable",
+                "fraction_subgoals_reached", "eval_mean_oracle_distance"):
+        assert key in run.data.metrics, key
+    assert run.data.metrics["labels_total"] == 120
+    arts = {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")}
+    assert "checkpoints/policy-000002.pt" in arts and "checkpoints/density-000002.pt" in arts
+    policy, _ = policy_from_bytes(download_bytes(summary["tracking_uri"], run.info.run_id, "checkpoints/policy-000002.pt"))
+    a = policy.act(np.array([[0.4, -0.4]]), np.array([[0.25, 0.25]]), np.random.default_rng(0))
+    assert a.shape == (1,) and 0 <= a[0] < 9
+    videos = [a.path for a in client.list_artifacts(run.info.run_id, "eval_videos")]
+    assert videos and videos[-1].endswith(".mp4")
+    assert summary["labels_used"] == 120 and summary["env_steps"] == 1200
+
+
+def test_each_of_the_six_tasks_ran_under_prefect(tiny_run):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    _, state = tiny_run
+    flow_run_id = state.state_details.flow_run_id
+    with get_client(sync_client=True) as client:
+        runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])), limit=200)
+    completed = {}
+    for tr in runs:
+        if tr.state and tr.state.is_completed():
+            name = tr.name.rsplit("-", 1)[0]
+            completed[name] = completed.get(name, 0) + 1
+    for name, n in {"collect": 3, "label_request": 3, "train_policy": 3, "train_density": 3,
+                    "train_proximity": 3, "evaluate": 2}.items():
+        assert completed.get(name) == n, (name, completed)
+
+
+def test_a_stopped_run_resumes_without_losing_or_repeating_anything(prefect_harness, tmp_path):
+    data_dir = str(tmp_path)
+    first = gear_run_flow(steps=800, seed=1, data_dir=data_dir, run_id="resume-me", overrides=_overrides())
+    shard0 = pd.read_parquet(os.path.join(data_dir, "runs/resume-me/trajectories/shard-000001.parquet"))
+    second = gear_run_flow(steps=1600, seed=1, data_dir=data_dir, run_id="resume-me", overrides=_overrides())
+    assert second["mlflow_run_id"] == first["mlflow_run_id"]
+    files = sorted(glob.glob(os.path.join(data_dir, "runs/resume-me/trajectories/*.parquet")))
+    assert len(files) == 4
+    pd.testing.assert_frame_equal(shard0, pd.read_parquet(files[1]))
+    steps = [m.step for m in client_for(second["tracking_uri"]).get_metric_history(second["mlflow_run_id"], "env_steps")]
+    assert steps == [400, 800, 1200, 1600]
+    assert second["labels_used"] == 4 * 40
+
+
+def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, capsys):
+    assert cli_main(["run", "--env", "mars", "--data-dir", str(tmp_path)]) == 2
+    assert "unknown env 'mars'; accepted: " in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(["run", "--method", "sarsa"])
+    assert "invalid choice: 'sarsa'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(["run", "--steps", "-10"])
+    assert "-10 is not accepted: the step budget must be a positive integer" in capsys.readouterr().err
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    assert cli_main(["run", "--data-dir", str(blocker / "data")]) == 2
+    assert f"data dir {str(blocker / 'data')!r} cannot be created" in capsys.readouterr().err
+
+
+def test_resuming_with_another_method_is_refused_and_keeps_the_data(tiny_run, capsys):
+    data_dir, _ = tiny_run
+    before = sorted(glob.glob(os.path.join(data_dir, "runs/tiny/**/*"), recursive=True))
+    assert cli_main(["run", "--run-id", "tiny", "--method", "huge", "--seed", "3", "--data-dir", data_dir]) == 2
+    assert "run 'tiny' exists with method='gear', not 'huge'" in capsys.readouterr().err
+    assert sorted(glob.glob(os.path.join(data_dir, "runs/tiny/**/*"), recursive=True)) == before
