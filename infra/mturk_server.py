@@ -324,7 +324,7 @@ class MTurkBackend:
 
     def op_UpdateExpirationForHIT(self, req: dict) -> dict:
         hit = self._hit(req["HITId"])
-        hit.expiration = float(req["ExpireAt"])
+        hit.expiration = max(float(req["ExpireAt"]), self.clock())  # a time in the past expires it now
         return {}
 
     def op_DeleteHIT(self, req: dict) -> dict:
