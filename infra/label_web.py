@@ -52,13 +52,16 @@ class WebLabelSource:
 
     name = "web"
 
-    def __init__(self, env, image_size: int = 128) -> None:
-        self.env = env
+    def __init__(self, env=None, image_size: int = 128) -> None:
+        self.env = env  # renders the images; harvest alone needs no env
         self.image_size = image_size
 
     def request(self, run: RunStore, request_id: str, pairs: pd.DataFrame) -> None:
         if pairs.empty:
             return
+        if self.env is None:
+            raise ValueError("WebLabelSource needs the env to render the pair images: build it as "
+                             "WebLabelSource(env) (e.g. WebLabelSource(ctx.make_env()))")
         keys = [store_pair_images(run.store, run.run_id, self.env, r.s_i, r.s_j, r.goal, self.image_size)
                 for r in pairs.itertuples(index=False)]
         queued = pd.DataFrame({
@@ -309,3 +312,25 @@ def serve(run_store: RunStore, token: str, host: str = "127.0.0.1", port: int = 
     """Start the labelling page for a run; returns the running server (stop() it, or use
     it as a context manager). Use port 0 for a free port; ``.page_url`` holds the link."""
     return LabelWebServer(run_store, token, host, port, lease_s, rng).start()
+
+
+def serve_forever(data_dir: str, run_id: str, host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
+                  endpoint_url: str | None = None) -> int:
+    """``gear label serve``: serve a run's queue until Ctrl-C; prints the page's link.
+    Without a token a random one is made (and printed: it is the only way in)."""
+    import secrets
+
+    from infra.blob_store import open_store
+
+    token = token or secrets.token_urlsafe(16)
+    app = serve(RunStore(open_store(data_dir, endpoint_url=endpoint_url), run_id), token, host, port)
+    print(f"labelling page for run {run_id}: {app.page_url}  ({app.queue.waiting()} pairs waiting; Ctrl-C stops)",
+          flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+    return 0

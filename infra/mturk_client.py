@@ -603,3 +603,57 @@ def make_mturk_source(run_store: RunStore, env, config: MTurkConfig, endpoint_ur
     image_store = s3_store if s3_store is not None else run_store.store
     requester = MTurkRequester(client or make_boto_client(config), env, config, image_store)
     return MTurkLabelSource(requester, rng if rng is not None else np.random.default_rng(seed))
+
+
+ENV_VARS = {
+    "GEAR_MTURK_ENDPOINT": "requester endpoint URL (default: the sandbox)",
+    "GEAR_MTURK_PRODUCTION": "1 to post paid HITs to the real marketplace (needs GEAR_MTURK_BUDGET_USD)",
+    "GEAR_MTURK_BUDGET_USD": "cap on dollars committed by the run (rewards + 20% fee)",
+    "GEAR_MTURK_ASSIGNMENTS": "workers per HIT (default 1)",
+    "GEAR_MTURK_REWARD": "dollars per assignment (default 0.50)",
+    "GEAR_MTURK_MASTERS": "0 to drop the Masters qualification (default 1)",
+    "GEAR_MTURK_IMAGE_STORE": "s3://bucket/prefix for the HIT images when the run's store is not on S3",
+    "GEAR_MTURK_S3_ENDPOINT": "S3 endpoint URL of that image store (MinIO, moto; default AWS)",
+}
+
+
+def mturk_config_from_environment(environ=None) -> MTurkConfig:
+    """An MTurkConfig from the GEAR_MTURK_* variables (see ENV_VARS); credentials are not
+    read here: boto3 takes them from its own chain (AWS_* variables, profile, role)."""
+    import os
+
+    env = os.environ if environ is None else environ
+    kwargs: dict = {}
+    if env.get("GEAR_MTURK_ENDPOINT"):
+        kwargs["endpoint_url"] = env["GEAR_MTURK_ENDPOINT"]
+    kwargs["production"] = env.get("GEAR_MTURK_PRODUCTION", "0") == "1"
+    for var, key, cast in (("GEAR_MTURK_BUDGET_USD", "budget_usd", float),
+                           ("GEAR_MTURK_ASSIGNMENTS", "assignments_per_hit", int), ("GEAR_MTURK_REWARD", "reward", str)):
+        if env.get(var):
+            try:
+                kwargs[key] = cast(env[var])
+            except ValueError:
+                raise ValueError(f"{var}={env[var]!r} is not accepted: {ENV_VARS[var]}") from None
+    kwargs["use_masters"] = env.get("GEAR_MTURK_MASTERS", "1") != "0"
+    return MTurkConfig(**kwargs)
+
+
+def mturk_source_from_environment(run_store: RunStore, env, run_config=None, environ=None) -> MTurkLabelSource:
+    """The source the flow builds for ``--labeler mturk``: config from GEAR_MTURK_*, the
+    images on the run's own store when it is S3, else on GEAR_MTURK_IMAGE_STORE; the
+    generator seeded from the run's seed."""
+    import os
+
+    from infra.blob_store import open_store
+
+    variables = os.environ if environ is None else environ
+    config = mturk_config_from_environment(variables)
+    image_store = None
+    if variables.get("GEAR_MTURK_IMAGE_STORE"):
+        image_store = open_store(variables["GEAR_MTURK_IMAGE_STORE"],
+                                 endpoint_url=variables.get("GEAR_MTURK_S3_ENDPOINT") or None)
+    elif not hasattr(run_store.store, "presigned_url"):
+        raise ValueError("MTurk workers fetch the images by URL: keep the run's data on S3 (--data-dir s3://...) "
+                         "or set GEAR_MTURK_IMAGE_STORE=s3://bucket/prefix")
+    seed = int(getattr(run_config, "seed", 0) or 0)
+    return make_mturk_source(run_store, env, config, s3_store=image_store, seed=seed)

@@ -370,3 +370,54 @@ def test_no_credential_reaches_logs_params_or_storage(s3_endpoint, mturk, caplog
     for hit_id in mturk.backend.hit_order:
         assert secret not in mturk.backend.question(hit_id)
     assert "ApproveAssignment" in mturk.backend.calls
+
+
+def test_source_from_environment_variables(s3_endpoint, mturk, tmp_path, monkeypatch):
+    from infra.blob_store import LocalBlobStore
+    from infra.mturk_client import mturk_config_from_environment, mturk_source_from_environment
+
+    cfg = mturk_config_from_environment({"GEAR_MTURK_BUDGET_USD": "12.5", "GEAR_MTURK_ASSIGNMENTS": "3",
+                                         "GEAR_MTURK_MASTERS": "0"})
+    assert (cfg.budget_usd, cfg.assignments_per_hit, cfg.use_masters, cfg.endpoint) == (12.5, 3, False, SANDBOX_ENDPOINT)
+    with pytest.raises(ValueError, match="GEAR_MTURK_BUDGET_USD='lots'"):
+        mturk_config_from_environment({"GEAR_MTURK_BUDGET_USD": "lots"})
+    with pytest.raises(ValueError, match="production=True needs a positive budget_usd"):
+        mturk_config_from_environment({"GEAR_MTURK_PRODUCTION": "1"})
+    local_run = RunStore(LocalBlobStore(tmp_path), "local")
+    with pytest.raises(ValueError, match="GEAR_MTURK_IMAGE_STORE"):
+        mturk_source_from_environment(local_run, ENV, environ={"GEAR_MTURK_ENDPOINT": mturk.url})
+    images = s3_store(s3_endpoint)
+    environ = {"GEAR_MTURK_ENDPOINT": mturk.url, "GEAR_MTURK_IMAGE_STORE": f"s3://{images.bucket}/imgs",
+               "GEAR_MTURK_S3_ENDPOINT": s3_endpoint}
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")  # boto3's own chain supplies credentials
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+    source = mturk_source_from_environment(local_run, ENV, environ=environ)
+    source.request(local_run, "req-0", make_pairs(8))
+    assert len(mturk.backend.hits) == 1
+    assert images.client.list_objects_v2(Bucket=images.bucket, Prefix="imgs/runs/local/images/")["KeyCount"] > 0
+
+
+def test_auto_approval_and_abandoned_assignments(s3_endpoint):
+    now = [1_000_000.0]
+    with LocalMTurkServer(MTurkBackend(clock=lambda: now[0])) as server:
+        config = MTurkConfig(assignments_per_hit=2, budget_usd=10.0, auto_approval_delay_s=3600,
+                             assignment_duration_s=600)
+        store, run, requester = setup(s3_endpoint, server, config)
+        (hit_id,) = requester.launch_batch(run, "req-0", make_pairs(8), np.random.default_rng(0))
+        rng = np.random.default_rng(0)
+        careful, spammer, slow = make_workforce(ENV, StoreEyes(store), {"careful": 1, "spammer_left": 1,
+                                                                        "quitter": 1}, rng)
+        server.backend.accept(hit_id, slow.worker_id)  # takes a slot and never submits
+        careful.work(server.backend, hit_id)
+        assert server.backend.get_status(hit_id) == "Unassignable"
+        now[0] += 601  # the slow worker's deadline passes: the slot comes back
+        assert server.backend.get_status(hit_id) == "Assignable"
+        spammer.work(server.backend, hit_id)
+        now[0] += 3601  # nobody reviewed in time: MTurk approves both on its own
+        report = requester.harvest(run)
+        reviews = requester.read_reviews(run).set_index("worker_id")
+        assert reviews.loc[careful.worker_id, "decision"] == "accept"
+        assert reviews.loc[spammer.worker_id, "decision"] == "approve_discard"  # paid already, answers unused
+        assert report.new_labels == 8 and set(run.read_labels()["annotator"]) == {careful.worker_id}
+        assert not {"ApproveAssignment", "RejectAssignment"} & set(server.backend.calls)
+        assert requester.costs(run)["spent_usd"] == pytest.approx(1.20)
