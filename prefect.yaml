@@ -1,0 +1,88 @@
+# Prefect deployments of the GEAR pipeline.
+#
+#   prefect work-pool create gear --type process     # once
+#   prefect deploy --all                             # from the project folder
+#   prefect worker start --pool gear                 # one or more workers
+#   prefect deployment run 'gear-run/four-rooms-gear'
+#
+# Each autonomous run has a fixed run_id: running the deployment again (after a crash,
+# a reboot, or to extend `steps`) resumes the same run from its storage and MLflow run.
+name: gear-pipeline
+prefect-version: 3.9.0
+
+pull:
+  - prefect.deployments.steps.set_working_directory:
+      directory: "{{ $PWD }}"
+
+definitions:
+  run_defaults: &run_defaults
+    entrypoint: flows/gear_flow.py:gear_run_flow
+    work_pool:
+      name: gear
+      work_queue_name: default
+
+deployments:
+  - name: four-rooms-gear
+    <<: *run_defaults
+    description: GEAR on Four Rooms with oracle labels (the embedded default of `make run`).
+    tags: [gear, four_rooms]
+    parameters:
+      env: four_rooms
+      method: gear
+      labeler: oracle
+      steps: 40000
+      seed: 0
+      data_dir: ./gear-data
+      run_id: four-rooms-gear-seed0
+
+  - name: four-rooms-gear-web
+    <<: *run_defaults
+    description: GEAR on Four Rooms with labels from the local labelling page (gear label serve).
+    tags: [gear, four_rooms, web]
+    parameters:
+      env: four_rooms
+      method: gear
+      labeler: web
+      steps: 200000
+      seed: 0
+      data_dir: ./gear-data
+      run_id: four-rooms-gear-web-seed0
+
+  - name: locobot-gear
+    <<: *run_defaults
+    description: GEAR on LoCoBot navigation (MuJoCo) with oracle labels.
+    tags: [gear, locobot]
+    parameters:
+      env: locobot
+      method: gear
+      labeler: oracle
+      steps: 60000
+      seed: 0
+      data_dir: ./gear-data
+      run_id: locobot-gear-seed0
+
+  - name: pusher-gear
+    <<: *run_defaults
+    description: GEAR on Block Pusher (MuJoCo) with oracle labels.
+    tags: [gear, pusher]
+    parameters:
+      env: pusher
+      method: gear
+      labeler: oracle
+      steps: 100000
+      seed: 0
+      data_dir: ./gear-data
+      run_id: pusher-gear-seed0
+
+  - name: kitchen-gear
+    <<: *run_defaults
+    description: GEAR on the Franka kitchen microwave (MuJoCo) with oracle labels.
+    tags: [gear, kitchen]
+    parameters:
+      env: kitchen
+      method: gear
+      labeler: oracle
+      steps: 100000
+      seed: 0
+      data_dir: ./gear-data
+      run_id: kitchen-gear-seed0
