@@ -1,0 +1,80 @@
+"""Shard and label storage, the same on a local folder and on S3 (moto's server)."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from infra.blob_store import LocalBlobStore, open_store
+from infra.shards import RunStore, labels_to_arrays
+from tests.s3_server import moto_s3_server, s3_store
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint():
+    with moto_s3_server() as endpoint:
+        yield endpoint
+
+
+@pytest.fixture(params=["local", "s3"])
+def store(request, tmp_path, s3_endpoint):
+    if request.param == "local":
+        return LocalBlobStore(tmp_path)
+    return s3_store(s3_endpoint)
+
+
+def _labels(ids, answer="i"):
+    return pd.DataFrame({
+        "label_id": ids, "run_id": "r", "request_id": "q", "pair_id": ids,
+        "s_i": [[0.0, 0.1]] * len(ids), "s_j": [[0.2, 0.3]] * len(ids), "goal": [[0.25, 0.25]] * len(ids),
+        "answer": answer, "source": "oracle", "annotator": "oracle", "hit_id": "", "assignment_id": "",
+        "created_at": pd.Timestamp("2026-12-13", tz="UTC"),
+    })
+
+
+def test_shards_are_immutable_and_listed_in_order(store):
+    run = RunStore(store, "run-1")
+    df = pd.DataFrame({"obs_0": np.arange(5.0), "action": np.arange(5)})
+    for i in (2, 0, 1):
+        run.write_shard(i, df.assign(shard_id=i))
+    assert run.shard_ids() == [0, 1, 2]
+    with pytest.raises(FileExistsError, match="shard 1 of run run-1 exists already"):
+        run.write_shard(1, df)
+    pd.testing.assert_frame_equal(run.read_shard(1), df.assign(shard_id=1))
+    assert len(run.read_shards()) == 15
+
+
+def test_labels_are_ingested_once_per_label_id(store):
+    run = RunStore(store, "run-1")
+    assert run.write_labels("a", _labels(["x", "y"])) is not None
+    assert run.write_labels("b", _labels(["y", "z", "z"])) is not None  # y is known, z given twice
+    assert run.write_labels("c", _labels(["x"])) is None  # nothing new: nothing written
+    labels = run.read_labels()
+    assert sorted(labels["label_id"]) == ["x", "y", "z"]
+    s_i, s_j, g, y = labels_to_arrays(pd.concat([labels, _labels(["u"], answer="unknown")]))
+    assert s_i.shape == (3, 2) and (y == 1).all()  # "unknown" carries no label
+
+
+def test_bad_labels_and_names_are_refused_with_the_value(store):
+    run = RunStore(store, "run-1")
+    with pytest.raises(ValueError, match=r"label answers \['left'\] are not accepted"):
+        run.write_labels("bad", _labels(["x"], answer="left"))
+    with pytest.raises(ValueError, match="run id '../escape' is not accepted"):
+        RunStore(store, "../escape")
+    assert run.label_keys() == []
+
+
+def test_a_local_write_is_atomic(tmp_path):
+    store = LocalBlobStore(tmp_path)
+    store.put_bytes("runs/a/x.bin", b"1" * 1000)
+    assert not [p for p in tmp_path.rglob(".tmp-*")]
+    store.put_bytes("runs/a/x.bin", b"2")
+    assert store.get_bytes("runs/a/x.bin") == b"2"
+    assert store.list("runs/") == ["runs/a/x.bin"]
+
+
+def test_open_store_rejects_what_it_cannot_use(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="cannot be created"):
+        open_store(str(tmp_path / "file" / "sub"))
+    with pytest.raises(ValueError, match="names no bucket"):
+        open_store("s3:///prefix")
