@@ -43,6 +43,7 @@ rho_0: the start pose plus uniform noise of +-0.005 m per axis, door closed.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 from pathlib import Path
 
@@ -138,6 +139,23 @@ def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> list[float]:
     return quat.tolist()
 
 
+def _prune_unused_assets(spec: mujoco.MjSpec) -> None:
+    """Drop the meshes, materials and textures of the removed kitchen items (and the
+    skybox): they would be compiled and uploaded to every GL context for nothing."""
+    used_meshes = {g.meshname for g in spec.geoms if g.meshname}
+    used_materials = {g.material for g in spec.geoms if g.material}
+    for mesh in list(spec.meshes):
+        if mesh.name not in used_meshes:
+            spec.delete(mesh)
+    for mat in list(spec.materials):
+        if mat.name not in used_materials:
+            spec.delete(mat)
+    used_textures = {t for mat in spec.materials for t in mat.textures if t}
+    for tex in list(spec.textures):
+        if tex.name not in used_textures:
+            spec.delete(tex)
+
+
 def build_spec(with_arm: bool) -> mujoco.MjSpec:
     """The microwave scene; with the Franka for rendering, without it for physics."""
     spec = mujoco.MjSpec.from_file(str(kitchen_assets_dir() / "kitchen_env_model.xml"))
@@ -153,6 +171,8 @@ def build_spec(with_arm: bool) -> mujoco.MjSpec:
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_WARMSTART
     spec.visual.global_.offwidth = 640
     spec.visual.global_.offheight = 640
+    spec.visual.quality.shadowsize = 0  # the asset's 4096 shadow map and 8x multisampling
+    spec.visual.quality.offsamples = 2  # make every GL context slow to create
     world = spec.worldbody
     counter = world.add_geom()
     counter.type = mujoco.mjtGeom.mjGEOM_BOX
@@ -196,6 +216,7 @@ def build_spec(with_arm: bool) -> mujoco.MjSpec:
         spec.delete(spec.body("panda0_link0").parent)
         for act in list(spec.actuators):
             spec.delete(act)
+    _prune_unused_assets(spec)
     return spec
 
 
@@ -239,12 +260,19 @@ class FrankaPoser:
         return err_pos
 
 
+@functools.lru_cache(maxsize=2)
+def compiled_model(with_arm: bool) -> mujoco.MjModel:
+    """The compiled scene, once per process (loading the meshes takes most of a second).
+    Envs share it read-only; each has its own ``MjData``."""
+    return build_spec(with_arm).compile()
+
+
 class KitchenEnv(GoalEnv):
     spec_ = KITCHEN_SPEC
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__(render_mode=render_mode)
-        self.model = build_spec(with_arm=False).compile()
+        self.model = compiled_model(with_arm=False)
         self.data = mujoco.MjData(self.model)
         self._tip = self.model.body("fingertip").mocapid[0]
         self._door_q = self.model.joint("microwave").qposadr[0]
@@ -302,7 +330,7 @@ class KitchenEnv(GoalEnv):
     # ---- rendering ----------------------------------------------------------------------
     def _ensure_render_model(self) -> None:
         if self._render_model is None:
-            self._render_model = build_spec(with_arm=True).compile()
+            self._render_model = compiled_model(with_arm=True)
             self._render_data = mujoco.MjData(self._render_model)
             self._poser = FrankaPoser(self._render_model, self._render_data)
             self._renderer = SceneRenderer(self._render_model)

@@ -15,10 +15,12 @@ dynamics are integrated during ``step``: the state is exactly the pose, which ma
 ``_set_state`` exact and ``step`` a function of the state alone.
 
 Oracle distance: the shortest collision-free path of the robot centre from state to
-goal in (x, y) (heading ignored, as the success test is on position only): the exact
-Euclidean distance where the straight segment clears every obstacle grown by the robot
-radius, else a Dijkstra field on a 0.05 m grid (cached per goal cell). Success within
-0.25 m.
+goal in (x, y) (heading ignored, as the success test is on position only), among the
+obstacles grown by the robot radius (less 1 cm, so a robot resting against furniture
+is in free space): the exact Euclidean distance where the straight segment is clear,
+else a straight leg from the goal to a box corner it sees plus that corner's Dijkstra
+field on a 0.05 m grid (8-connected; fields precomputed once), see
+:class:`envs.occupancy.GeodesicDistance`. Success within 0.25 m.
 
 rho_0: the start (2, -1, 0) plus uniform noise of +-0.05 m in x, y and +-1/12
 (15 deg) in theta, so that headings stay off the density's bin edges.
@@ -46,6 +48,7 @@ TURN_STEP = 1.0 / 6.0  # 30 degrees in units of pi
 SWEEP_STEP = 0.02
 CONTACT_TOLERANCE = 1e-3
 GRID_RESOLUTION = 0.05
+ORACLE_SLACK = 0.01
 MARKER_Z = 0.705  # top face of the two markers
 MARKER_OFFSET = 0.1  # red marker this far ahead of the centre, blue this far behind
 RHO0_NOISE = (0.05, 0.05, 1.0 / 12.0)
@@ -89,6 +92,20 @@ def obstacle_boxes(model: mujoco.MjModel) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64)
 
 
+_GEODESICS: dict[bytes, GeodesicDistance] = {}
+
+
+def _geodesic_for(boxes: np.ndarray) -> GeodesicDistance:
+    """The oracle's distance model of a layout, built once per process (its corner
+    fields take about half a second) and shared by every env of that layout."""
+    key = boxes.tobytes()
+    if key not in _GEODESICS:
+        inflated = inflate_boxes(boxes, ROBOT_RADIUS - ORACLE_SLACK)
+        grid = OccupancyGrid.from_boxes(ARENA_LOW, ARENA_HIGH, GRID_RESOLUTION, inflated)
+        _GEODESICS[key] = GeodesicDistance(grid, inflated)
+    return _GEODESICS[key]
+
+
 class LocobotEnv(GoalEnv):
     spec_ = LOCOBOT_SPEC
 
@@ -99,13 +116,10 @@ class LocobotEnv(GoalEnv):
         self._robot_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "robot_base")
         self._ghost = self.model.body("ghost").mocapid[0]
         self.boxes = obstacle_boxes(self.model)
-        inflated = inflate_boxes(self.boxes, ROBOT_RADIUS)
-        # cells are free when the robot fits, with a hair of slack so that a robot
-        # stopped 1 mm short of contact still sits in a free cell
-        grid = OccupancyGrid.from_boxes(ARENA_LOW, ARENA_HIGH, GRID_RESOLUTION,
-                                        inflate_boxes(self.boxes, ROBOT_RADIUS - 0.01))
-        self.grid = grid
-        self.geodesic = GeodesicDistance(grid, inflated)
+        # configuration-space obstacles: the boxes grown by the robot radius, less 1 cm of
+        # slack so that a robot stopped 1 mm short of contact is still in free space
+        self.geodesic = _geodesic_for(self.boxes)
+        self.grid = self.geodesic.grid
         self._renderer: SceneRenderer | None = None
         self._set_state(self.backward_goal)
 

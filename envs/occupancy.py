@@ -10,9 +10,8 @@ configuration space where every obstacle is inflated by the robot radius.
   vectorised Bellman-Ford sweeps that converge to the same fixed point as Dijkstra.
 * :class:`GeodesicDistance` answers batched queries: where the straight segment between
   two points is free (line of sight) the distance is the exact Euclidean one; otherwise
-  it is looked up in the goal's distance field. Fields are cached by grid cell, and a
-  batch is evaluated from whichever side (states or goals) has fewer distinct cells,
-  since the grid distance is symmetric.
+  the path leaves the goal straight to a box corner it sees and follows that corner's
+  grid field, precomputed once for every corner (see the class docstring).
 """
 
 from __future__ import annotations
@@ -179,24 +178,52 @@ def segments_hit_boxes(p: np.ndarray, q: np.ndarray, boxes: np.ndarray) -> np.nd
     return np.any(enter < leave - 1e-12, axis=-1)
 
 
+def box_corners(boxes: np.ndarray, margin: float) -> np.ndarray:
+    """The 4 corners (n*4, 2) of each box (cx, cy, hx, hy), pushed ``margin`` outwards
+    along both axes (so they sit in free space just off the box)."""
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
+    boxes = np.asarray(boxes, dtype=np.float64)
+    return (boxes[:, None, :2] + signs[None] * (boxes[:, None, 2:] + margin)).reshape(-1, 2)
+
+
 class GeodesicDistance:
     """Batched shortest-path distances between points of an arena with box obstacles.
 
     boxes: obstacle rows (cx, cy, hx, hy), already inflated by the robot radius.
     grid: the occupancy grid of the same inflated boxes.
+    corner_margin: how far off each box corner its anchor point sits.
+
+    A pair in line of sight gets its Euclidean distance. Otherwise a shortest path
+    leaves ``b`` straight towards a box corner it sees (paths around boxes bend only at
+    corners), so ``d(a, b) = min over corners c visible from b of |b - c| + F_c(a)``, with
+    ``F_c`` the grid Dijkstra field from corner ``c``. The fields of all corners are
+    computed once, at construction, so a query costs array lookups whatever the goals.
+    A pair where ``b`` sees no corner (never in the LoCoBot room) falls back to a field
+    from ``b``'s own cell, computed on demand and cached by cell (LRU).
     """
 
-    def __init__(self, grid: OccupancyGrid, boxes: np.ndarray, max_cached_fields: int = 2048) -> None:
+    def __init__(self, grid: OccupancyGrid, boxes: np.ndarray, corner_margin: float = 0.02,
+                 max_cached_fields: int = 256) -> None:
         self.grid = grid
         self.boxes = np.asarray(boxes, dtype=np.float64)
         self.max_cached_fields = max_cached_fields
         self._nearest_free = grid.nearest_free_cell()
         self._fields: OrderedDict[int, np.ndarray] = OrderedDict()
+        corners = box_corners(self.boxes, corner_margin)
+        low, high = np.asarray(grid.low), np.asarray(grid.high)
+        inside = np.all((corners > low) & (corners < high), axis=-1)
+        corners = corners[inside]
+        cells = grid.cell_of(corners)
+        free = grid.free[cells[:, 0], cells[:, 1]] & ~_inside_any(corners, self.boxes)
+        self.corners = corners[free]
+        flat = np.ravel_multi_index((cells[free, 0], cells[free, 1]), grid.shape)
+        self._corner_fields = np.stack([
+            distance_field(grid.free, tuple(np.unravel_index(c, grid.shape)), grid.resolution).ravel()
+            for c in flat
+        ]).astype(np.float32) if len(flat) else np.zeros((0, grid.free.size), dtype=np.float32)
 
     def field_from(self, flat_cell: int) -> np.ndarray:
-        """The distance field (flattened, float32) from a free cell; least recently used
-        fields are dropped beyond ``max_cached_fields`` (a 0.05 m field of the LoCoBot
-        room is 38 kB)."""
+        """The distance field (flattened, float32) from a free cell, cached (LRU)."""
         f = self._fields.get(flat_cell)
         if f is None:
             src = np.unravel_index(flat_cell, self.grid.shape)
@@ -214,6 +241,15 @@ class GeodesicDistance:
         flat = np.ravel_multi_index((idx[..., 0], idx[..., 1]), self.grid.shape)
         return self._nearest_free[flat]
 
+    def _via_corners(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """min over corners c visible from b of |b - c| + F_c(a); inf if b sees none."""
+        if len(self.corners) == 0:
+            return np.full(len(a), np.inf)
+        sees = ~segments_hit_boxes(b[:, None, :], self.corners[None, :, :], self.boxes)
+        leg = np.linalg.norm(b[:, None, :] - self.corners[None, :, :], axis=-1)
+        rest = self._corner_fields[:, self._free_cells(a)].T  # (n, corners)
+        return np.min(np.where(sees, leg + rest, np.inf), axis=-1)
+
     def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Distance between points a (..., 2) and b (..., 2), broadcast."""
         a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
@@ -223,13 +259,22 @@ class GeodesicDistance:
         out = np.linalg.norm(a - b, axis=-1)
         blocked = segments_hit_boxes(a, b, self.boxes)
         if blocked.any():
-            ca = self._free_cells(a[blocked])
-            cb = self._free_cells(b[blocked])
-            src, dst = (cb, ca) if len(np.unique(cb)) <= len(np.unique(ca)) else (ca, cb)
-            vals = np.empty(len(src))
-            for cell in np.unique(src):
-                sel = src == cell
-                vals[sel] = self.field_from(int(cell))[dst[sel]]
-            # the grid path can never be shorter than the straight line
+            ab, bb = a[blocked], b[blocked]
+            vals = self._via_corners(ab, bb)
+            missing = ~np.isfinite(vals)
+            if missing.any():
+                ca = self._free_cells(ab[missing])
+                cb = self._free_cells(bb[missing])
+                fallback = np.empty(len(ca))
+                for cell in np.unique(cb):
+                    sel = cb == cell
+                    fallback[sel] = self.field_from(int(cell))[ca[sel]]
+                vals[missing] = fallback
+            # the path can never be shorter than the straight line
             out[blocked] = np.maximum(vals, out[blocked])
         return out.reshape(shape)
+
+
+def _inside_any(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    q = np.abs(points[:, None, :] - boxes[None, :, :2]) - boxes[None, :, 2:]
+    return np.any(np.all(q < 0, axis=-1), axis=-1)
