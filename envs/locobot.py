@@ -10,7 +10,8 @@ moved kinematically: a forward move is swept in 2 cm sub-moves, each checked for
 contacts with the furniture and walls by MuJoCo's collision detection; at the first
 contact the position is bisected down to 1 mm, so the robot stops just short of
 contact (within 1 mm) and never enters furniture. A free forward move goes exactly
-0.25 m along the heading. Rotations never collide (the footprint is a disc). No
+0.25 m along the heading. Rotations never collide (the footprint is a disc). A robot
+set into a colliding pose (by ``reset``) may leave with a forward move that ends free. No
 dynamics are integrated during ``step``: the state is exactly the pose, which makes
 ``_set_state`` exact and ``step`` a function of the state alone.
 
@@ -169,6 +170,11 @@ class LocobotEnv(GoalEnv):
     def _sweep_forward(self, x: float, y: float, theta: float) -> tuple[float, float]:
         """Move up to FORWARD_STEP along the heading; stop just short of a contact."""
         c, s = np.cos(np.pi * theta), np.sin(np.pi * theta)
+        if self._pose_collides(x, y):
+            # started in contact (a state set from outside): a move that ends free is
+            # allowed, so such a state is never a trap
+            tx, ty = x + c * FORWARD_STEP, y + s * FORWARD_STEP
+            return (x, y) if self._pose_collides(tx, ty) else (tx, ty)
         n_sub = int(np.ceil(FORWARD_STEP / SWEEP_STEP))
         free_t = 0.0
         for k in range(1, n_sub + 1):

@@ -120,12 +120,15 @@ class PusherEnv(GoalEnv):
         return self.data.qpos[self._puck_qpos].copy()
 
     def _hand_target(self, hand: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """Full move, else each axis alone, else stay; never into a wall."""
+        """Full move, else each axis alone, else stay; never into a wall (a hand set
+        inside one by ``reset`` may move where it overlaps less, so it is never stuck)."""
+        depth_now = max(float(circle_box_depth(hand, HAND_RADIUS, self.walls)), 0.0)
         for d in (delta, np.array([delta[0], 0.0]), np.array([0.0, delta[1]])):
             if not d.any():
                 continue
             target = np.clip(hand + d, HAND_LOW, HAND_HIGH)
-            if circle_box_depth(target, HAND_RADIUS, self.walls) <= 0.0:
+            depth = circle_box_depth(target, HAND_RADIUS, self.walls)
+            if depth <= 0.0 or depth < depth_now:
                 return target
         return hand.copy()
 

@@ -148,6 +148,11 @@ def test_locobot_stops_at_furniture_and_walls(envs):
     np.testing.assert_array_equal(env.state, stopped)
     assert not env.collides(stopped)
     assert env.collides(stopped + np.array([0.002, 0.0, 0.0]))
+    # a pose set inside the couch's reach is not a trap: a move that ends free escapes
+    env.reset(options={"state": np.array([-0.8, 0.3, 0.0])})
+    assert env.collides(env.state)
+    env.step(FORWARD)
+    np.testing.assert_allclose(env.state, [-0.55, 0.3, 0.0], atol=1e-12)
     # the east wall's inner face is at x = 3
     env.reset(options={"state": np.array([2.0, -1.0, 0.0])})
     for _ in range(5):
@@ -245,6 +250,10 @@ def test_pusher_push_moves_puck_and_it_stops_when_pushing_stops(envs):
     np.testing.assert_array_equal(env.state, s)  # no-op: nothing slides on
     env.step(1)  # east is blocked by the wall (x -0.125..-0.075, y up to 0.65)
     np.testing.assert_array_equal(env.state, s)
+    # a hand set inside a wall is not stuck: it may move to where it overlaps less
+    env.reset(options={"state": np.array([-0.1, 0.5, 0.2, 0.6])})
+    env.step(5)  # west
+    np.testing.assert_allclose(env.state[:2], [-0.12, 0.5], atol=1e-12)
 
 
 def test_pusher_random_policy_explores_and_stays_in_bounds(envs):
