@@ -36,8 +36,14 @@ the handle at that angle) and close it again (backward goal: the start pose, doo
 
 Oracle (GEAR): with ``e = |goal angle - angle|``: if ``e < 0.1``:
 ``|ee - goal ee| + e``; else ``|ee - hook(angle)| + 1 + e`` (``hook`` is the slot behind
-the handle at the current door angle; the bonus 1 + e keeps every state that has not
-moved the door yet farther than every state that has). Success: oracle < 0.15.
+the handle at the current door angle). The end-effector box's diagonal is 0.87 m, so
+every state within the tolerance (distance < 0.97) ranks closer than every state outside
+it (> 1.1), and outside it moving the door towards the goal still lowers the distance.
+Success: oracle < 0.15 (door within 0.15 rad and the arm near the goal's position).
+Why the arm is not simulated (D4RL welds a mocap body to a dynamic Franka): with joint
+dynamics the arm's 9 joint angles and velocities would be hidden state, so the 4-D
+state could neither be set exactly nor determine the next step, and 9 more dofs with
+mesh collisions would cost several times the step time.
 rho_0: the start pose plus uniform noise of +-0.005 m per axis, door closed.
 """
 

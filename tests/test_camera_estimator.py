@@ -20,7 +20,7 @@ from envs.camera_estimator import (
     RobotPoseEstimator,
     find_blob,
 )
-from envs.locobot import FORWARD, wrap_theta
+from envs.locobot import FORWARD, MARKER_OFFSET, MARKER_Z, wrap_theta
 from envs.pusher import PUCK_RADIUS, PusherEnv, circle_box_depth
 from envs.robot_interface import CameraStateReader, SimulatedLocobot, rendered_plane_calibration
 
@@ -86,6 +86,9 @@ def sim_robot():
 
 def test_rendered_frames_match_true_pose(sim_robot):
     """>= 50 random collision-free poses: position within 2 cm, heading within 3 deg."""
+    model = sim_robot.env.model  # the estimator's constants describe the model's markers
+    np.testing.assert_allclose(model.geom("marker_red").pos, [MARKER_OFFSET, 0, MARKER_Z - 0.005])
+    np.testing.assert_allclose(model.geom("marker_blue").pos, [-MARKER_OFFSET, 0, MARKER_Z - 0.005])
     reader = CameraStateReader(sim_robot, sim_robot.pose_estimator())
     rng = np.random.default_rng(0)
     poses = sim_robot.env.sample_free_states(rng, 60)
