@@ -583,8 +583,14 @@ class MTurkLabelSource:
         self.rng = rng
 
     def request(self, run: RunStore, request_id: str, pairs: pd.DataFrame) -> None:
-        if len(pairs):
+        """Launch the batch. Past the budget cap nothing is launched and the run goes on
+        with the labels it has (a warning is logged): labels never stop exploration."""
+        if not len(pairs):
+            return
+        try:
             self.requester.launch_batch(run, request_id, pairs, self.rng)
+        except BudgetExceeded as exc:
+            log.warning("request %s not launched: %s", request_id, exc)
 
     def harvest(self, run: RunStore) -> HarvestReport:
         return self.requester.harvest(run)

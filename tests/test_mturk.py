@@ -139,6 +139,9 @@ def test_budget_cap_is_enforced_before_any_hit_is_created(s3_endpoint, mturk):
     with pytest.raises(BudgetExceeded, match=r"\$1\.80 committed"):
         requester.launch_batch(run, "req-2", make_pairs(8, request_id="req-2"), np.random.default_rng(0))
     assert len(mturk.backend.hits) == 1
+    # through the LabelSource interface the run goes on: nothing launched, no exception
+    MTurkLabelSource(requester, np.random.default_rng(0)).request(run, "req-3", make_pairs(8, request_id="req-3"))
+    assert len(mturk.backend.hits) == 1
     # the account's balance is checked too
     poor = LocalMTurkServer(MTurkBackend(balance_usd="1.00")).start()
     try:
