@@ -202,12 +202,18 @@ class LocobotEnv(GoalEnv):
         return out
 
     def sample_free_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """Uniform collision-free poses (x, y on free grid cells, any heading)."""
+        """Uniform collision-free poses (x, y at centres of free grid cells where the
+        robot touches nothing, any heading)."""
         free = np.argwhere(self.grid.free)
-        cells = free[rng.integers(len(free), size=n)]
-        xy = self.grid.cell_centre(cells)
-        theta = rng.uniform(-1.0, 1.0, size=n)
-        return np.column_stack([xy, wrap_theta(theta)])
+        out = np.empty((0, 3))
+        while len(out) < n:
+            cells = free[rng.integers(len(free), size=n)]
+            xy = self.grid.cell_centre(cells)
+            theta = wrap_theta(rng.uniform(-1.0, 1.0, size=n))
+            poses = np.column_stack([xy, theta])
+            ok = np.array([not self.collides(p) for p in poses])
+            out = np.concatenate([out, poses[ok]])
+        return out[:n]
 
     # ---- the synthetic human ----------------------------------------------------------
     def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
