@@ -256,6 +256,17 @@ def test_pusher_push_moves_puck_and_it_stops_when_pushing_stops(envs):
     np.testing.assert_allclose(env.state[:2], [-0.12, 0.5], atol=1e-12)
 
 
+def test_pusher_puck_is_not_squeezed_through_a_wall(envs):
+    env = envs["pusher"]
+    env.reset(options={"state": np.array([-0.24, 0.55, -0.2, 0.55])})
+    for _ in range(6):
+        env.step(1)  # east, towards the first wall's left face at x = -0.125
+    s = env.state
+    np.testing.assert_allclose(s[:2], [-0.18, 0.55], atol=1e-12)  # refused once blocked
+    assert -0.15 < s[2] < -0.125 - 0.02  # the puck (radius 0.02) stays left of the wall
+    assert s[3] == pytest.approx(0.55, abs=1e-3)
+
+
 def test_pusher_random_policy_explores_and_stays_in_bounds(envs):
     env = envs["pusher"]
     env.reset(seed=0)
