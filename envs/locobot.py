@@ -23,8 +23,11 @@ else a straight leg from the goal to a box corner it sees plus that corner's Dij
 field on a 0.05 m grid (8-connected; fields precomputed once), see
 :class:`envs.occupancy.GeodesicDistance`. Success within 0.25 m.
 
-rho_0: the start (2, -1, 0) plus uniform noise of +-0.05 m in x, y and +-1/12
-(15 deg) in theta, so that headings stay off the density's bin edges.
+rho_0: the start (2, -1) plus uniform noise of +-0.05 m in x and y, heading uniform in
+(1, 29) deg. Rotations are exact multiples of 30 deg, so every heading the robot can
+reach is ``k * 30 deg + theta_0`` and falls strictly inside one of the density's 12
+heading bins of 30 deg (their edges are the multiples of 30 deg): one heading direction,
+one bin, never split by noise around an edge.
 """
 
 from __future__ import annotations
@@ -52,7 +55,8 @@ GRID_RESOLUTION = 0.05
 ORACLE_SLACK = 0.01
 MARKER_Z = 0.705  # top face of the two markers
 MARKER_OFFSET = 0.1  # red marker this far ahead of the centre, blue this far behind
-RHO0_NOISE = (0.05, 0.05, 1.0 / 12.0)
+RHO0_NOISE = 0.05
+RHO0_HEADING = (1.0 / 180.0, 29.0 / 180.0)  # theta range of rho_0 (1 to 29 deg)
 
 ACTION_NAMES = ("rotate_cw", "rotate_ccw", "forward", "noop")
 ROTATE_CW, ROTATE_CCW, FORWARD, NOOP = range(4)
@@ -196,9 +200,9 @@ class LocobotEnv(GoalEnv):
 
     def sample_rho0(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
         shape = (3,) if n is None else (n, 3)
-        noise = rng.uniform(-1.0, 1.0, size=shape) * np.asarray(RHO0_NOISE)
-        out = self.backward_goal + noise
-        out[..., 2] = wrap_theta(out[..., 2])
+        out = np.empty(shape)
+        out[..., :2] = self.backward_goal[:2] + rng.uniform(-RHO0_NOISE, RHO0_NOISE, size=(*shape[:-1], 2))
+        out[..., 2] = rng.uniform(*RHO0_HEADING, size=shape[:-1])
         return out
 
     def sample_free_states(self, rng: np.random.Generator, n: int) -> np.ndarray:

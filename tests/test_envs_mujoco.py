@@ -100,6 +100,22 @@ def test_rho0_and_oracle_shapes(envs, name):
 
 
 # ---- LoCoBot ---------------------------------------------------------------------------------
+def test_locobot_headings_from_rho0_never_straddle_a_density_bin_edge(envs):
+    env = envs["locobot"]
+    spec = env.spec_
+    starts = env.sample_rho0(np.random.default_rng(0), 200)
+    assert np.all((starts[:, 2] > 0) & (starts[:, 2] < 1.0 / 6.0))
+    np.testing.assert_array_less(np.abs(starts[:, :2] - [2.0, -1.0]), 0.05 + 1e-12)
+    rng = np.random.default_rng(1)
+    for s0 in starts[:20]:
+        env.reset(options={"state": s0})
+        for a in rng.choice([ROTATE_CW, ROTATE_CCW], size=30):
+            env.step(a)
+            turns = np.round((env.state[2] - s0[2]) * 6.0)  # whole 30 deg turns
+            frac = (env.state[2] - spec.low[2]) / (spec.high[2] - spec.low[2]) * spec.density_bins[2]
+            assert int(np.floor(frac)) == int((turns + 6) % 12)  # bin k for heading k*30deg+theta0
+
+
 def test_locobot_forward_moves_exactly_quarter_metre_along_heading(envs):
     env = envs["locobot"]
     for theta in (0.0, 1.0 / 6.0, -0.5, 1.0, 0.75):
