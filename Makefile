@@ -40,6 +40,7 @@ test: $(STAMP) system-deps
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
+	$(PY) bench/env_speed.py
 	$(PY) bench/four_rooms_methods.py
 
 clean:

@@ -95,6 +95,17 @@ def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id:
     return ctx, first_round
 
 
+def load_run_context(data_dir: str, run_id: str, s3_endpoint_url: str | None = None) -> RunContext:
+    """The context of an existing run, from its run.json."""
+    store = open_store(data_dir, endpoint_url=s3_endpoint_url)
+    state = RunStore(store, run_id).read_state()
+    if state is None:
+        raise ValueError(f"no run {run_id!r} under {store.url}; start it with `gear run --run-id {run_id}`")
+    return RunContext(config=RunConfig.from_dict(state["config"]), data_dir=data_dir, run_id=run_id,
+                      tracking_uri=state["tracking_uri"], mlflow_run_id=state["mlflow_run_id"],
+                      s3_endpoint_url=s3_endpoint_url)
+
+
 def run_round(ctx: RunContext, r: int) -> dict[str, float]:
     """One round of the DAG; returns the round's metrics."""
     c = ctx.config
@@ -112,6 +123,11 @@ def run_round(ctx: RunContext, r: int) -> dict[str, float]:
         out = fut.result()
         if name == "harvest":
             metrics["labels_new_harvested"] = float(out["new_labels"])
+            decided = out["accepted_assignments"] + out["rejected_assignments"]
+            if decided:
+                metrics["harvest_acceptance_rate"] = out["accepted_assignments"] / decided
+            if c.labeler == "mturk":
+                metrics["mturk_spent_usd"] = float(out["spent_usd"])
         else:
             metrics.update(out["metrics"])
     env_steps = steps_through_round(ctx, r)
@@ -125,7 +141,7 @@ def run_round(ctx: RunContext, r: int) -> dict[str, float]:
 
 
 @flow(name="gear-run")
-def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = "oracle", steps: int = 30_000,
+def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = "oracle", steps: int = 40_000,
                   seed: int = 0, data_dir: str = "./gear-data", tracking_uri: str | None = None,
                   run_id: str | None = None, overrides: dict | None = None,
                   s3_endpoint_url: str | None = None) -> dict:

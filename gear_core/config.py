@@ -38,16 +38,22 @@ class NetworkConfig:
 class PolicyConfig:
     """lr: Adam learning rate. batch_size / updates_per_round: hindsight batches per
     training round. grad_clip: max gradient norm. relabel_window: the farthest a
-    relabelled goal lies after its step (in stored steps)."""
+    relabelled goal lies after its step (in stored steps). ema_decay: the policy that
+    acts (collects and is evaluated) is an exponential moving average of the trained
+    weights with this decay per update (0 acts with the trained weights): it smooths
+    GCSL's swings from one checkpoint to the next."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
     batch_size: int = 256
     updates_per_round: int = 300
     grad_clip: float = 5.0
-    relabel_window: int = 50
+    relabel_window: int = 150
+    ema_decay: float = 0.995
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"PolicyConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         _positive("PolicyConfig", lr=self.lr, batch_size=self.batch_size, grad_clip=self.grad_clip,
                   updates_per_round=self.updates_per_round, relabel_window=self.relabel_window)
 
@@ -78,7 +84,7 @@ class DensityConfig:
     window: the farthest a "later state" lies after its step (stored steps).
     threshold: epsilon, the pair count at which a candidate counts as reachable."""
 
-    window: int = 50
+    window: int = 20
     threshold: float = 5.0
 
     def __post_init__(self) -> None:
@@ -100,8 +106,8 @@ class ExplorationConfig:
     stop_window: int = 10
     random_steps: int = 20
     temperature: float = 1.0
-    action_temperature: float = 1.0
-    epsilon: float = 0.1
+    action_temperature: float = 0.3
+    epsilon: float = 0.05
 
     def __post_init__(self) -> None:
         _positive("ExplorationConfig", subgoal_every=self.subgoal_every, n_candidates=self.n_candidates,
@@ -123,12 +129,15 @@ class RunConfig:
     max_labels: stop requesting once this many have been requested (0 = no cap).
     oracle_noise: probability the oracle labeller flips an answer.
     eval_every_rounds / eval_episodes: checkpoint evaluation from rho_0.
+    eval_temperature: the policy's sampling temperature in the evaluation whose success
+        rate is reported (``eval_success_rate``); a greedy evaluation is logged beside
+        it (``eval_greedy_success_rate``). 0 makes the reported one greedy.
     """
 
     env: str = "four_rooms"
     method: str = "gear"
     labeler: str = "oracle"
-    steps: int = 30_000
+    steps: int = 40_000
     seed: int = 0
     round_steps: int = 1000
     warmup_steps: int = 1000
@@ -137,6 +146,7 @@ class RunConfig:
     oracle_noise: float = 0.0
     eval_every_rounds: int = 5
     eval_episodes: int = 10
+    eval_temperature: float = 0.3
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     proximity: ProximityConfig = field(default_factory=ProximityConfig)
     density: DensityConfig = field(default_factory=DensityConfig)
@@ -155,6 +165,8 @@ class RunConfig:
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
         if not 0.0 <= self.oracle_noise <= 0.5:
             raise ValueError(f"oracle_noise must be in [0, 0.5], got {self.oracle_noise}")
+        if self.eval_temperature < 0:
+            raise ValueError(f"eval_temperature must be >= 0, got {self.eval_temperature}")
         if self.eval_every_rounds <= 0 or self.eval_episodes <= 0:
             raise ValueError("eval_every_rounds and eval_episodes must be > 0")
 

@@ -33,8 +33,9 @@ class EvaluationResult:
 
 
 def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
-                    goal: np.ndarray | None = None) -> EvaluationResult:
-    """Rolls the policy out greedily from ``episodes`` rho_0 samples."""
+                    goal: np.ndarray | None = None, temperature: float = 0.0) -> EvaluationResult:
+    """Rolls the policy out from ``episodes`` rho_0 samples: greedily, or sampling
+    from softmax(logits / temperature) when ``temperature`` > 0."""
     envs = [make_env() for _ in range(episodes)]
     spec = envs[0].spec_
     goal = envs[0].forward_goal if goal is None else np.asarray(goal, dtype=np.float64)
@@ -50,7 +51,7 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
         if idx.size == 0:
             break
         states = np.stack([envs[i].state for i in idx])
-        actions = policy.act(states, np.broadcast_to(goal, states.shape), rng, temperature=0.0)
+        actions = policy.act(states, np.broadcast_to(goal, states.shape), rng, temperature=temperature)
         for i, a in zip(idx, actions):
             _, _, _, _, info = envs[i].step(int(a))
             steps[i] += 1

@@ -37,15 +37,23 @@ class GoalPolicy(nn.Module):
         return np.minimum((p.cumsum(axis=-1) < u).sum(axis=-1), self.n_actions - 1)
 
 
+@torch.no_grad()
+def ema_update(target: nn.Module, source: nn.Module, decay: float) -> None:
+    """target <- decay * target + (1 - decay) * source, parameter by parameter."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.mul_(decay).add_(s, alpha=1.0 - decay)
+
+
 def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: np.ndarray, actions: np.ndarray,
                  next_states: np.ndarray, stream_ids: np.ndarray, config: PolicyConfig,
-                 rng: np.random.Generator) -> dict[str, float]:
+                 rng: np.random.Generator, ema: GoalPolicy | None = None) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
-    batches. Returns the mean loss and the accuracy on the last batches."""
+    batches (and, with ``ema``, the moving average updated after each step). Returns
+    the mean loss and the accuracy on the last batches."""
     ends = stream_ends(stream_ids)
     s_t = as_tensor(states)
     ns_t = as_tensor(next_states)
-    a_t = torch.as_tensor(np.asarray(actions), dtype=torch.long)
+    a_t = torch.as_tensor(np.array(actions, dtype=np.int64))
     losses, accs = [], []
     policy.train()
     for _ in range(config.updates_per_round):
@@ -57,6 +65,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
         optimizer.step()
+        if ema is not None:
+            ema_update(ema, policy, config.ema_decay)
         losses.append(loss.item())
         accs.append((logits.argmax(-1) == a_t[t1_t]).float().mean().item())
     policy.eval()

@@ -33,13 +33,19 @@ def _net_dict(net: NetworkConfig) -> dict:
     return {"hidden": list(net.hidden), "fourier_scale": net.fourier_scale}
 
 
-def policy_to_bytes(policy: GoalPolicy, optimizer, env_name: str, config: PolicyConfig, seed: int) -> bytes:
+def policy_to_bytes(policy: GoalPolicy, optimizer, env_name: str, config: PolicyConfig, seed: int,
+                    ema: GoalPolicy | None = None) -> bytes:
     return _to_bytes({"kind": "policy", "env": env_name, "network": _net_dict(config.network), "seed": seed,
-                      "model": policy.state_dict(), "optimizer": optimizer.state_dict() if optimizer else None})
+                      "model": policy.state_dict(), "ema": ema.state_dict() if ema is not None else None,
+                      "optimizer": optimizer.state_dict() if optimizer else None})
 
 
-def policy_from_bytes(data: bytes, config: PolicyConfig | None = None) -> tuple[GoalPolicy, dict]:
-    """(policy, raw checkpoint dict). The network shape comes from the checkpoint."""
+def policy_from_bytes(data: bytes, config: PolicyConfig | None = None, weights: str = "acting") -> tuple[GoalPolicy, dict]:
+    """(policy, raw checkpoint dict). The network shape comes from the checkpoint.
+    ``weights="acting"`` gives the policy that acts (the moving average when the
+    checkpoint has one), ``"trained"`` the optimiser's weights."""
+    if weights not in ("acting", "trained"):
+        raise ValueError(f"weights must be 'acting' or 'trained', got {weights!r}")
     ck = _from_bytes(data)
     if ck.get("kind") != "policy":
         raise ValueError(f"not a policy checkpoint (kind={ck.get('kind')!r})")
@@ -47,7 +53,8 @@ def policy_from_bytes(data: bytes, config: PolicyConfig | None = None) -> tuple[
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     cfg = PolicyConfig(network=net) if config is None else config
     policy = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, int(ck["seed"]))
-    policy.load_state_dict(ck["model"])
+    use_ema = weights == "acting" and ck.get("ema") is not None
+    policy.load_state_dict(ck["ema"] if use_ema else ck["model"])
     policy.eval()
     return policy, ck
 

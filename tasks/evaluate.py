@@ -21,8 +21,12 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
     if policy is None:
         raise RuntimeError(f"no policy checkpoint up to round {round_index} in {ctx.store.base}")
     rng = np.random.default_rng(ctx.seed_for("evaluate", round_index))
-    result = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng)
+    result = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng,
+                             temperature=ctx.config.eval_temperature)
     metrics = result.as_metrics()
+    if ctx.config.eval_temperature > 0:
+        greedy = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng, temperature=0.0)
+        metrics["eval_greedy_success_rate"] = greedy.success_rate
     if log_artifacts:
         client = ctx.mlflow
         for kind in ("policy", "proximity", "density"):

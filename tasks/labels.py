@@ -25,7 +25,7 @@ def make_label_source(ctx: RunContext, round_index: int) -> LabelSource:
     if c.labeler == "web":
         from infra.label_web import WebLabelSource
 
-        return WebLabelSource()
+        return WebLabelSource(ctx.make_env())
     if c.labeler == "mturk":
         from infra.mturk_client import mturk_source_from_environment
 

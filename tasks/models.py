@@ -26,11 +26,12 @@ def latest_key(ctx: RunContext, kind: str, upto_round: int | None = None) -> tup
     return rounds[-1] if rounds else None
 
 
-def load_latest_policy(ctx: RunContext, upto_round: int | None = None, with_checkpoint: bool = False):
+def load_latest_policy(ctx: RunContext, upto_round: int | None = None, with_checkpoint: bool = False,
+                       weights: str = "acting"):
     found = latest_key(ctx, "policy", upto_round)
     if found is None:
         return (None, None) if with_checkpoint else None
-    policy, ck = policy_from_bytes(ctx.store.store.get_bytes(found[1]), ctx.config.policy)
+    policy, ck = policy_from_bytes(ctx.store.store.get_bytes(found[1]), ctx.config.policy, weights=weights)
     return (policy, ck) if with_checkpoint else policy
 
 

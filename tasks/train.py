@@ -6,6 +6,8 @@ exists already is not trained again (idempotent after a crash)."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from prefect import task
@@ -29,17 +31,24 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
         return {"skipped": True, "metrics": {}}
     configure_torch()
     spec = ctx.make_env().spec_
-    policy, ck = load_latest_policy(ctx, upto_round=round_index - 1, with_checkpoint=True)
+    policy, ck = load_latest_policy(ctx, upto_round=round_index - 1, with_checkpoint=True, weights="trained")
     if policy is None:
         policy = GoalPolicy(spec.low, spec.high, spec.n_actions, c.policy, ctx.seed_for("policy-init", 0))
+    ema = None
+    if c.policy.ema_decay > 0:
+        ema = copy.deepcopy(policy)
+        if ck is not None and ck.get("ema") is not None:
+            ema.load_state_dict(ck["ema"])
     optimizer = torch.optim.Adam(policy.parameters(), lr=c.policy.lr)
     if ck is not None and ck.get("optimizer"):
         optimizer.load_state_dict(ck["optimizer"])
     buf: Buffer = load_buffer(store, spec.state_dim, upto_shard=round_index)
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
-    metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng)
-    store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0)))
+    metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng,
+                         ema=ema)
+    store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0),
+                                               ema=ema))
     metrics["buffer_rows"] = float(len(buf))
     return {"skipped": False, "metrics": metrics}
 

@@ -138,3 +138,35 @@ def test_resuming_with_another_method_is_refused_and_keeps_the_data(tiny_run, ca
     assert cli_main(["run", "--run-id", "tiny", "--method", "huge", "--seed", "3", "--data-dir", data_dir]) == 2
     assert "run 'tiny' exists with method='gear', not 'huge'" in capsys.readouterr().err
     assert sorted(glob.glob(os.path.join(data_dir, "runs/tiny/**/*"), recursive=True)) == before
+
+
+def test_web_labels_arrive_asynchronously_and_never_block_the_run(prefect_harness, tmp_path):
+    """Nobody answers during the first rounds: the run goes on. Answers given later,
+    between two invocations, are used by the next train_proximity."""
+    from infra.blob_store import LocalBlobStore
+    from infra.label_web import LabelQueue
+    from infra.shards import RunStore
+
+    data_dir = str(tmp_path)
+    first = gear_run_flow(steps=800, seed=2, labeler="web", data_dir=data_dir, run_id="web-run", overrides=_overrides())
+    client = client_for(first["tracking_uri"])
+    assert first["labels_used"] == 0
+    assert not client.get_metric_history(first["mlflow_run_id"], "proximity_heldout_accuracy")
+    run = RunStore(LocalBlobStore(data_dir), "web-run")
+    queue = LabelQueue(run)
+    assert queue.waiting() == 2 * 40  # two rounds of requests queued for the page
+    env = __import__("envs").make_env("four_rooms")
+    for _ in range(25):  # a person answers 25 of them, like the oracle would
+        lease = queue.next("alice")
+        row = queue._pairs[[p for p in queue._order if queue._pairs[p]["goal_key"] == lease["goal_key"]
+                            and lease["left_key"] in (queue._pairs[p]["i_key"], queue._pairs[p]["j_key"])][0]]
+        left_is_i = lease["left_key"] == row["i_key"]
+        d_i = env.oracle_distance(np.asarray(row["s_i"]), np.asarray(row["goal"]))
+        d_j = env.oracle_distance(np.asarray(row["s_j"]), np.asarray(row["goal"]))
+        closer_left = (d_i < d_j) == left_is_i
+        assert queue.answer(lease["lease_id"], "left" if closer_left else "right", "alice") == "ok"
+    second = gear_run_flow(steps=1200, seed=2, labeler="web", data_dir=data_dir, run_id="web-run", overrides=_overrides())
+    assert second["mlflow_run_id"] == first["mlflow_run_id"] and second["labels_used"] == 25
+    hist = client.get_metric_history(second["mlflow_run_id"], "proximity_labels")
+    assert [m.value for m in hist] == [25]
+    assert client.get_metric_history(second["mlflow_run_id"], "annotators_distinct")[-1].value == 1

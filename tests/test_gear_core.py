@@ -170,12 +170,13 @@ def test_exploration_alternates_goals_and_stops_trigger_random_steps():
     env = make_env("four_rooms")
     env.reset(seed=0)
     cfg = ExplorationConfig(random_steps=20, epsilon=0.0)
-    out, carry, st = explore(env, 200, "gcsl", _AlwaysNoop(), None, None, 5.0, None, cfg,
+    n = 4 * env.spec_.episode_length
+    out, carry, st = explore(env, n, "gcsl", _AlwaysNoop(), None, None, 5.0, None, cfg,
                              np.random.default_rng(0), ExplorerCarry())
-    assert carry.episode == 4 and carry.direction == 0  # 4 episodes of 50 steps: F, B, F, B
+    assert carry.episode == 4 and carry.direction == 0  # 4 whole episodes: F, B, F, B
     assert set(out["direction"]) <= {0, 1}
     assert st.stops >= 4  # the no-op policy "stops" after stop_window steps each time
-    assert st.steps_taken == 200 and st.steps_stored == len(out["action"]) < 200
+    assert st.steps_taken == n and st.steps_stored == len(out["action"]) < n
 
 
 # ---- configuration -------------------------------------------------------------------------
