@@ -41,7 +41,10 @@ class PolicyConfig:
     relabelled goal lies after its step (in stored steps). ema_decay: the policy that
     acts (collects and is evaluated) is an exponential moving average of the trained
     weights with this decay per update (0 acts with the trained weights): it smooths
-    GCSL's swings from one checkpoint to the next."""
+    GCSL's swings from one checkpoint to the next. relabel_discount: a relabelled
+    sample whose goal lies k steps ahead weighs relabel_discount**k (1 = plain GCSL):
+    among the ways the data got from s to g, the quicker ones count more (the
+    discounted relabelling weight of weighted GCSL, Yang et al. 2022)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -50,8 +53,11 @@ class PolicyConfig:
     grad_clip: float = 5.0
     relabel_window: int = 150
     ema_decay: float = 0.995
+    relabel_discount: float = 0.97
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.relabel_discount <= 1.0:
+            raise ValueError(f"PolicyConfig.relabel_discount must be in (0, 1], got {self.relabel_discount}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PolicyConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         _positive("PolicyConfig", lr=self.lr, batch_size=self.batch_size, grad_clip=self.grad_clip,

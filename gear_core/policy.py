@@ -60,7 +60,12 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         t1, t2 = hindsight_indices(ends, config.relabel_window, config.batch_size, rng)
         t1_t = torch.as_tensor(t1)
         logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
-        loss = nn.functional.cross_entropy(logits, a_t[t1_t])
+        if config.relabel_discount < 1.0:
+            w = torch.as_tensor(config.relabel_discount ** (t2 - t1), dtype=torch.float32)
+            ce = nn.functional.cross_entropy(logits, a_t[t1_t], reduction="none")
+            loss = (w * ce).sum() / w.sum()
+        else:
+            loss = nn.functional.cross_entropy(logits, a_t[t1_t])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
