@@ -37,6 +37,16 @@ class GoalPolicy(nn.Module):
         return np.minimum((p.cumsum(axis=-1) < u).sum(axis=-1), self.n_actions - 1)
 
 
+def relabel_loss(logits: torch.Tensor, actions: torch.Tensor, steps_ahead: np.ndarray, discount: float) -> torch.Tensor:
+    """Cross-entropy of the taken actions, each sample weighted by
+    discount**steps_ahead (normalised); discount 1 is plain GCSL's mean."""
+    ce = nn.functional.cross_entropy(logits, actions, reduction="none")
+    if discount >= 1.0:
+        return ce.mean()
+    w = torch.as_tensor(discount ** np.asarray(steps_ahead, dtype=np.float64), dtype=torch.float32)
+    return (w * ce).sum() / w.sum()
+
+
 @torch.no_grad()
 def ema_update(target: nn.Module, source: nn.Module, decay: float) -> None:
     """target <- decay * target + (1 - decay) * source, parameter by parameter."""
@@ -60,12 +70,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         t1, t2 = hindsight_indices(ends, config.relabel_window, config.batch_size, rng)
         t1_t = torch.as_tensor(t1)
         logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
-        if config.relabel_discount < 1.0:
-            w = torch.as_tensor(config.relabel_discount ** (t2 - t1), dtype=torch.float32)
-            ce = nn.functional.cross_entropy(logits, a_t[t1_t], reduction="none")
-            loss = (w * ce).sum() / w.sum()
-        else:
-            loss = nn.functional.cross_entropy(logits, a_t[t1_t])
+        loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)

@@ -9,7 +9,7 @@ import torch
 from gear_core.config import DensityConfig, ExplorationConfig, NetworkConfig, PolicyConfig, ProximityConfig, RunConfig
 from gear_core.density import TabularDensity
 from gear_core.exploration import ExplorerCarry, choose_subgoal, explore, ExplorationStats
-from gear_core.policy import GoalPolicy, train_policy
+from gear_core.policy import GoalPolicy, ema_update, relabel_loss, train_policy
 from gear_core.proximity import ProximityModel, bradley_terry_loss, bradley_terry_prob, train_proximity
 from gear_core.relabel import hindsight_indices, relabel_batch, remove_stationary, stream_ends
 from gear_core.subgoals import sample_subgoal
@@ -195,3 +195,21 @@ def test_config_roundtrips_through_a_dict():
     c = RunConfig(method="huge", steps=1234, policy=PolicyConfig(updates_per_round=7), density=DensityConfig(threshold=3))
     assert RunConfig.from_dict(c.to_dict()) == c
     assert c.to_params()["policy.updates_per_round"] == "7"
+
+
+def test_relabel_loss_weighs_quicker_paths_more():
+    logits = torch.log(torch.tensor([[0.5, 0.5], [0.9, 0.1]]))
+    actions = torch.tensor([0, 1])
+    ce = np.array([-math.log(0.5), -math.log(0.1)])
+    w = np.array([0.9 ** 0, 0.9 ** 10])
+    assert relabel_loss(logits, actions, np.array([0, 10]), 0.9).item() == pytest.approx((w * ce).sum() / w.sum(), rel=1e-5)
+    assert relabel_loss(logits, actions, np.array([0, 10]), 1.0).item() == pytest.approx(ce.mean(), rel=1e-5)
+
+
+def test_ema_update_moves_towards_the_trained_weights():
+    a, b = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        a.weight.fill_(0.0)
+        b.weight.fill_(1.0)
+    ema_update(a, b, 0.9)
+    assert torch.allclose(a.weight, torch.full_like(a.weight, 0.1))
