@@ -86,3 +86,41 @@ deployments:
       seed: 0
       data_dir: ./gear-data
       run_id: kitchen-gear-seed0
+
+  # Crowd labels beside a running run (see flows/label_flows.py). Set GEAR_MTURK_*
+  # (README) and AWS credentials in the worker's environment; sandbox is the default.
+  - name: four-rooms-mturk
+    <<: *run_defaults
+    description: GEAR on Four Rooms with labels from MTurk HITs (sandbox unless GEAR_MTURK_PRODUCTION=1).
+    tags: [gear, four_rooms, mturk]
+    parameters:
+      env: four_rooms
+      method: gear
+      labeler: mturk
+      steps: 200000
+      seed: 0
+      data_dir: s3://my-gear-bucket/gear-data
+      run_id: four-rooms-gear-mturk-seed0
+
+  - name: launch-hit-batch
+    entrypoint: flows/label_flows.py:launch_label_batch
+    work_pool:
+      name: gear
+    description: Launch one HIT batch (8 targets + 4 controls per HIT) from the run's newest shard.
+    tags: [gear, mturk]
+    parameters:
+      run_id: four-rooms-gear-mturk-seed0
+      data_dir: s3://my-gear-bucket/gear-data
+      n_pairs: 96
+
+  - name: harvest-labels
+    entrypoint: flows/label_flows.py:harvest_labels_flow
+    work_pool:
+      name: gear
+    description: Harvest submitted assignments every 5 minutes; approve/reject; log labels, annotators, cost.
+    tags: [gear, mturk]
+    schedules:
+      - interval: 300
+    parameters:
+      run_id: four-rooms-gear-mturk-seed0
+      data_dir: s3://my-gear-bucket/gear-data

@@ -105,7 +105,9 @@ class ExplorationConfig:
     actions after a stop (or when nothing is reachable). temperature: softmax
     temperature of the sub-goal choice over -d_phi. action_temperature: sampling
     temperature of the policy during collection (0 = greedy). epsilon: probability
-    of a uniformly random action during collection."""
+    of a uniformly random action during collection. goal_as_candidate: gear also
+    offers the episode's goal itself as a candidate, so it is commanded directly
+    whenever the density says it is reachable from where the robot is."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -114,6 +116,7 @@ class ExplorationConfig:
     temperature: float = 1.0
     action_temperature: float = 0.3
     epsilon: float = 0.05
+    goal_as_candidate: bool = False
 
     def __post_init__(self) -> None:
         _positive("ExplorationConfig", subgoal_every=self.subgoal_every, n_candidates=self.n_candidates,

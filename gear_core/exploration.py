@@ -109,6 +109,9 @@ def choose_subgoal(method: str, state: np.ndarray, goal: np.ndarray, candidates:
         return goal
     n = min(config.n_candidates, len(candidates))
     cand = candidates[rng.integers(0, len(candidates), size=n)]
+    if method == "gear" and config.goal_as_candidate:
+        cand = np.vstack([cand, goal[None]])
+        n += 1
     dist = proximity.distance(cand, goal)
     mask = None
     if method == "gear" and density is not None:
