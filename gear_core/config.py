@@ -155,7 +155,7 @@ class RunConfig:
     oracle_noise: float = 0.0
     eval_every_rounds: int = 5
     eval_episodes: int = 10
-    eval_temperature: float = 0.3
+    eval_temperature: float = 1.0
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     proximity: ProximityConfig = field(default_factory=ProximityConfig)
     density: DensityConfig = field(default_factory=DensityConfig)
