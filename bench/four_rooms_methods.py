@@ -1,11 +1,12 @@
 """Benchmark: gear, huge and gcsl on Four Rooms, several seeds, one step budget.
 
-    .venv/bin/python bench/four_rooms_methods.py --steps 40000 --seeds 0 1 2
+    .venv/bin/python bench/four_rooms_methods.py --steps 30000 --seeds 0 1 2 --jobs 2
 
-Every run goes through the real pipeline (Prefect flow, Parquet shards, MLflow) under
-one temporary Prefect server. Prints a markdown table of the final success rate from
-rho_0 (mean and per seed), the best checkpoint's, labels used and wall time, and
-writes the rows to bench/results/four_rooms_methods.json.
+Every run is a real `gear run` (Prefect flow, Parquet shards, MLflow), in its own
+process and data dir, ``--jobs`` at a time (one torch thread each). Prints a markdown
+table of the final success rate from rho_0 (sampled policy, the reported metric; and
+greedy), the mean over all checkpoints after the first third of the run (stability),
+labels used and wall time; writes the rows to bench/results/four_rooms_methods.json.
 """
 
 from __future__ import annotations
@@ -14,48 +15,63 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
-os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def one_run(method: str, seed: int, steps: int, out: Path) -> dict:
+    data_dir = out / f"{method}-s{seed}"
+    env = dict(os.environ, GEAR_TORCH_THREADS="1", PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    t0 = time.time()
+    proc = subprocess.run([str(ROOT / ".venv/bin/gear"), "run", "--env", "four_rooms", "--method", method,
+                           "--steps", str(steps), "--seed", str(seed), "--data-dir", str(data_dir),
+                           "--run-id", f"bench-{method}-s{seed}"], env=env, capture_output=True, text=True)
+    wall = time.time() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{method} seed {seed} failed:\n{proc.stderr[-3000:]}")
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{data_dir.resolve()}/mlflow.db")
+    run = client.search_runs([client.get_experiment_by_name("gear-four_rooms").experiment_id])[0]
+    hist = sorted(client.get_metric_history(run.info.run_id, "eval_success_rate"), key=lambda m: m.step)
+    greedy = sorted(client.get_metric_history(run.info.run_id, "eval_greedy_success_rate"), key=lambda m: m.step)
+    late = [m.value for m in hist if m.step >= steps / 3]
+    return {"method": method, "seed": seed, "final_success": hist[-1].value,
+            "final_greedy": greedy[-1].value if greedy else float("nan"),
+            "late_mean_success": statistics.mean(late) if late else float("nan"),
+            "labels": int(run.data.metrics.get("labels_total", 0)), "wall_s": wall,
+            "mlflow_run_id": run.info.run_id}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=40_000)
+    parser.add_argument("--steps", type=int, default=30_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", default=["gear", "huge", "gcsl"])
-    parser.add_argument("--data-dir", default="bench/results/four_rooms-data")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", default=str(ROOT / "bench/results/four_rooms_methods"))
     args = parser.parse_args()
-
-    from flows.gear_flow import gear_run_flow
-    from infra.tracking import client_for
-
-    rows = []
-    for method in args.methods:
-        for seed in args.seeds:
-            t0 = time.time()
-            summary = gear_run_flow(env="four_rooms", method=method, steps=args.steps, seed=seed,
-                                    data_dir=args.data_dir, run_id=f"bench-{method}-s{seed}-{int(t0)}")
-            hist = client_for(summary["tracking_uri"]).get_metric_history(summary["mlflow_run_id"], "eval_success_rate")
-            rows.append({"method": method, "seed": seed, "final_success": summary["final_success_rate"],
-                         "best_success": max(m.value for m in hist), "labels": summary["labels_used"],
-                         "wall_s": time.time() - t0, "mlflow_run_id": summary["mlflow_run_id"]})
-            print(json.dumps(rows[-1]), flush=True)
-    out = Path("bench/results")
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "four_rooms_methods.json").write_text(json.dumps(rows, indent=2))
+    jobs = [(m, s) for m in args.methods for s in args.seeds]
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(lambda job: one_run(job[0], job[1], args.steps, out), jobs))
+    for r in rows:
+        print(json.dumps(r), flush=True)
+    (out / "results.json").write_text(json.dumps(rows, indent=2))
     print(f"\nFour Rooms, {args.steps} env steps, oracle labels, seeds {args.seeds}\n")
-    print("| method | final success (mean) | per seed | best checkpoint (mean) | labels (mean) | wall s (mean) |")
-    print("|---|---|---|---|---|---|")
+    print("| method | final success (mean) | per seed | greedy final (mean) | mean over last 2/3 of checkpoints | labels | wall s |")
+    print("|---|---|---|---|---|---|---|")
     for method in args.methods:
         r = [x for x in rows if x["method"] == method]
-        print(f"| {method} | {statistics.mean(x['final_success'] for x in r):.2f} | "
-              f"{', '.join(f'{x['final_success']:.1f}' for x in r)} | {statistics.mean(x['best_success'] for x in r):.2f} | "
+        per_seed = ", ".join(f"{x['final_success']:.1f}" for x in r)
+        print(f"| {method} | {statistics.mean(x['final_success'] for x in r):.2f} | {per_seed} | "
+              f"{statistics.mean(x['final_greedy'] for x in r):.2f} | {statistics.mean(x['late_mean_success'] for x in r):.2f} | "
               f"{statistics.mean(x['labels'] for x in r):.0f} | {statistics.mean(x['wall_s'] for x in r):.0f} |")
     return 0
 
