@@ -30,7 +30,7 @@ deployments:
       env: four_rooms
       method: gear
       labeler: oracle
-      steps: 40000
+      steps: 30000
       seed: 0
       data_dir: ./gear-data
       run_id: four-rooms-gear-seed0

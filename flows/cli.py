@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--env", default="four_rooms", help="environment (see `gear envs`)")
     run.add_argument("--method", default="gear", choices=METHODS)
     run.add_argument("--labeler", default="oracle", choices=LABELERS)
-    run.add_argument("--steps", type=_positive_int, default=40_000, help="env-step budget")
+    run.add_argument("--steps", type=_positive_int, default=30_000, help="env-step budget")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--data-dir", default="./gear-data", help="folder or s3://bucket/prefix for shards and labels")
     run.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite file in the data dir)")

@@ -141,7 +141,7 @@ def run_round(ctx: RunContext, r: int) -> dict[str, float]:
 
 
 @flow(name="gear-run")
-def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = "oracle", steps: int = 40_000,
+def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = "oracle", steps: int = 30_000,
                   seed: int = 0, data_dir: str = "./gear-data", tracking_uri: str | None = None,
                   run_id: str | None = None, overrides: dict | None = None,
                   s3_endpoint_url: str | None = None) -> dict:

@@ -146,7 +146,7 @@ class RunConfig:
     env: str = "four_rooms"
     method: str = "gear"
     labeler: str = "oracle"
-    steps: int = 40_000
+    steps: int = 30_000
     seed: int = 0
     round_steps: int = 1000
     warmup_steps: int = 1000
