@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -83,6 +84,23 @@ def store_pair_images(store: BlobStore, run_id: str, env, s_i, s_j, goal, size: 
         s_i=store_image(store, run_id, env, s_i, goal, size=size),
         s_j=store_image(store, run_id, env, s_j, goal, size=size),
     )
+
+
+def store_images(store: BlobStore, run_id: str, env, specs: list[tuple], size: int = IMAGE_SIZE,
+                 max_workers: int = 8) -> list[str]:
+    """Store many images at once: ``specs`` are (kind, state, goal) triples. Each distinct
+    image is written once (a HIT shows the same goal many times; writing one key twice
+    at the same moment also trips some S3 servers), in parallel threads since S3 round
+    trips dominate (boto3 clients are thread-safe). Returns the keys in order."""
+    keys = [image_key(run_id, kind, np.asarray(st, dtype=np.float64),
+                      None if g is None else np.asarray(g, dtype=np.float64), size) for kind, st, g in specs]
+    unique = {}
+    for key, spec in zip(keys, specs):
+        unique.setdefault(key, spec)
+    with ThreadPoolExecutor(max_workers=max_workers) as pool:
+        list(pool.map(lambda spec: store_image(store, run_id, env, spec[1], spec[2], kind=spec[0], size=size),
+                      unique.values()))
+    return keys
 
 
 def read_sidecar(store: BlobStore, png_key: str) -> dict:

@@ -37,14 +37,13 @@ import hashlib
 import json
 import logging
 import uuid
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from decimal import Decimal, InvalidOperation
 
 import numpy as np
 import pandas as pd
 
-from infra.label_images import store_pair_images
+from infra.label_images import store_images
 from infra.label_sources import HarvestReport
 from infra.mturk_protocol import (SUBMIT_URLS, ParsedAnswers, QuestionView, Review, ReviewRules,
                                   build_question_html, clean_text, parse_answers, review_assignment,
@@ -322,12 +321,10 @@ class MTurkRequester:
     def _create_hit(self, run: RunStore, hit: dict) -> dict:
         cfg = self.config
         url = lambda key: self.image_store.presigned_url(key, expires_s=cfg.url_expiry_s)  # noqa: E731
-        store = lambda q: store_pair_images(self.image_store, run.run_id, self.env, q["left_state"],  # noqa: E731
-                                            q["right_state"], q["goal"], cfg.image_size)
-        with ThreadPoolExecutor(max_workers=8) as pool:  # S3 round trips dominate; boto3 clients are thread-safe
-            images = list(pool.map(store, hit["questions"]))
-        views = [QuestionView(q["qid"], url(im.goal), url(im.s_i), url(im.s_j))
-                 for q, im in zip(hit["questions"], images)]
+        specs = [spec for q in hit["questions"] for spec in (
+            ("goal", q["goal"], None), ("state", q["left_state"], q["goal"]), ("state", q["right_state"], q["goal"]))]
+        keys = store_images(self.image_store, run.run_id, self.env, specs, cfg.image_size)
+        views = [QuestionView(q["qid"], *map(url, keys[3 * n:3 * n + 3])) for n, q in enumerate(hit["questions"])]
         question = wrap_html_question(build_question_html(views, cfg.title, submit_url=SUBMIT_URLS[cfg.marketplace]))
         params = dict(MaxAssignments=cfg.assignments_per_hit, AutoApprovalDelayInSeconds=cfg.auto_approval_delay_s,
                       LifetimeInSeconds=cfg.lifetime_s, AssignmentDurationInSeconds=cfg.assignment_duration_s,
