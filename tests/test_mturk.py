@@ -6,7 +6,6 @@ from __future__ import annotations
 import logging
 from decimal import Decimal
 
-import boto3
 import botocore.exceptions
 import numpy as np
 import pandas as pd
@@ -15,10 +14,10 @@ import pytest
 from envs import make_env
 from infra.mturk_client import (MASTERS_QUALIFICATION, SANDBOX_ENDPOINT, BudgetExceeded, MTurkConfig,
                                 MTurkLabelSource, MTurkRequester, make_mturk_source)
-from infra.mturk_protocol import QUESTION_XML_LIMIT, ReviewRules, parse_question_html
+from infra.mturk_protocol import QUESTION_XML_LIMIT, parse_question_html
 from infra.mturk_server import LocalMTurkServer, MTurkBackend
 from infra.shards import RunStore, labels_to_arrays, parquet_bytes_to_df
-from infra.simulated_workers import StoreEyes, WorkerProfile, make_workforce, work_all
+from infra.simulated_workers import StoreEyes, make_workforce, work_all
 from tests.s3_server import moto_s3_server, mturk_client, s3_store
 
 logging.getLogger("werkzeug").setLevel(logging.ERROR)
