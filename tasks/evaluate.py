@@ -14,6 +14,9 @@ from tasks.context import RunContext, configure_torch
 from tasks.models import latest_key, load_latest_policy
 
 
+MAX_VIDEO_FRAMES = 60  # MuJoCo renders cost up to 0.3 s a frame: a video shows at most this many
+
+
 @task(name="evaluate", cache_policy=NO_CACHE, retries=1)
 def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: bool = True) -> dict:
     configure_torch()
@@ -36,7 +39,9 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
                           f"{kind}-{found[0]:06d}.pt")
         env = ctx.make_env()
         goal = env.forward_goal
-        frames = [env.render_state(s, goal, size=128) for s in result.first_trajectory]
+        traj = result.first_trajectory
+        keep = np.unique(np.linspace(0, len(traj) - 1, num=min(len(traj), MAX_VIDEO_FRAMES)).round().astype(int))
+        frames = [env.render_state(traj[i], goal, size=128) for i in keep]
         log_bytes(client, ctx.mlflow_run_id, encode_mp4(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.mp4")
         log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
     return {"metrics": metrics, "env_steps": env_steps}

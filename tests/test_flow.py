@@ -170,3 +170,23 @@ def test_web_labels_arrive_asynchronously_and_never_block_the_run(prefect_harnes
     hist = client.get_metric_history(second["mlflow_run_id"], "proximity_labels")
     assert [m.value for m in hist] == [25]
     assert client.get_metric_history(second["mlflow_run_id"], "annotators_distinct")[-1].value == 1
+
+
+@pytest.mark.parametrize("env_name", ["locobot", "pusher", "kitchen"])
+def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_path, env_name):
+    over = _overrides() | {"round_steps": 150, "warmup_steps": 150, "labels_per_round": 20, "eval_episodes": 2,
+                           "eval_every_rounds": 1}
+    summary = gear_run_flow(env=env_name, steps=300, seed=0, data_dir=str(tmp_path), run_id=f"{env_name}-tiny",
+                            overrides=over)
+    client = client_for(summary["tracking_uri"])
+    run = client.get_run(summary["mlflow_run_id"])
+    assert client.get_experiment(run.info.experiment_id).name == f"gear-{env_name}"
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "eval_success_rate")] == [150, 300]
+    assert "proximity_heldout_accuracy" in run.data.metrics and "fraction_candidates_reachable" in run.data.metrics
+    videos = [a.path for a in client.list_artifacts(run.info.run_id, "eval_videos")]
+    assert len(videos) == 2
+    shard = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000001.parquet"))
+    from envs import make_env
+
+    d = make_env(env_name).spec_.state_dim
+    assert {f"obs_{k}" for k in range(d)} <= set(shard.columns) and f"obs_{d}" not in shard.columns
