@@ -15,6 +15,7 @@ shard left it, nothing collected or counted twice.
 
 from __future__ import annotations
 
+import json
 import time
 import uuid
 from dataclasses import replace
@@ -30,6 +31,7 @@ from infra.tracking import (
     default_artifact_root,
     default_tracking_uri,
     ensure_experiment,
+    log_bytes,
     log_metrics,
     start_run,
     ui_command,
@@ -37,7 +39,7 @@ from infra.tracking import (
 from tasks.collect import collect, steps_through_round
 from tasks.context import RunContext
 from tasks.evaluate import evaluate
-from tasks.labels import harvest_labels, label_metrics, label_request
+from tasks.labels import harvest_labels, label_metrics, label_request, mturk_hit_ids
 from tasks.train import train_density, train_policy, train_proximity
 
 
@@ -135,6 +137,8 @@ def run_round(ctx: RunContext, r: int) -> dict[str, float]:
         metrics.update(evaluate.submit(ctx, r, env_steps, wait_for=[futures["policy"]]).result()["metrics"])
     if c.uses_labels:
         metrics.update(label_metrics(ctx))
+    if c.labeler == "mturk" and "eval_success_rate" in metrics:
+        log_bytes(ctx.mlflow, ctx.mlflow_run_id, json.dumps(mturk_hit_ids(ctx), indent=1).encode(), "mturk", "hit_ids.json")
     metrics["env_steps"] = float(env_steps)
     metrics["round"] = float(r)
     return metrics

@@ -18,7 +18,7 @@ from prefect import flow
 from flows.gear_flow import load_run_context
 from infra.tracking import log_bytes, log_metrics
 from tasks.collect import steps_through_round
-from tasks.labels import comparison_pairs, label_metrics, make_label_source
+from tasks.labels import comparison_pairs, label_metrics, make_label_source, mturk_hit_ids
 
 
 @flow(name="launch-label-batch")
@@ -56,9 +56,7 @@ def harvest_labels_flow(run_id: str, data_dir: str = "./gear-data", s3_endpoint_
     step = steps_through_round(ctx, shards[-1]) if shards else 0
     log_metrics(ctx.mlflow, ctx.mlflow_run_id, metrics, step=step)
     if ctx.config.labeler == "mturk":
-        hits = ctx.store.store.list(f"{ctx.store.base}/mturk/hits/")
-        hit_ids = [json.loads(ctx.store.store.get_bytes(k)).get("hit_id") for k in hits]
-        log_bytes(ctx.mlflow, ctx.mlflow_run_id, json.dumps(sorted(h for h in hit_ids if h), indent=1).encode(),
+        log_bytes(ctx.mlflow, ctx.mlflow_run_id, json.dumps(mturk_hit_ids(ctx), indent=1).encode(),
                   "mturk", "hit_ids.json")
     return {"new_labels": report.new_labels, "accepted": report.accepted_assignments,
             "rejected": report.rejected_assignments, "spent_usd": report.spent_usd, "notes": report.notes[:20]}

@@ -102,3 +102,12 @@ def label_metrics(ctx: RunContext) -> dict[str, float]:
     for source, n in labels["source"].value_counts().items() if len(labels) else []:
         out[f"labels_{source}"] = float(n)
     return out
+
+
+def mturk_hit_ids(ctx: RunContext) -> list[str]:
+    """HIT ids the run has created (read from the MTurk records in its store)."""
+    import json
+
+    keys = ctx.store.store.list(f"{ctx.store.base}/mturk/hits/")
+    ids = [json.loads(ctx.store.store.get_bytes(k)).get("hit_id") for k in keys]
+    return sorted(i for i in ids if i)
