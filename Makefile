@@ -41,7 +41,7 @@ test: $(STAMP) system-deps
 
 bench: $(STAMP)
 	$(PY) bench/env_speed.py
-	$(PY) bench/four_rooms_methods.py
+	$(PY) bench/methods.py
 
 clean:
 	rm -rf $(VENV) gear-data

@@ -1,6 +1,7 @@
-"""Benchmark: gear, huge and gcsl on Four Rooms, several seeds, one step budget.
+"""Benchmark: gear, huge and gcsl on one env (Four Rooms by default), several seeds, one step budget.
 
-    .venv/bin/python bench/four_rooms_methods.py --steps 30000 --seeds 0 1 2 --jobs 2
+    .venv/bin/python bench/methods.py --steps 20000 --seeds 0 1 2 --jobs 2
+    .venv/bin/python bench/methods.py --env pusher --steps 30000 --seeds 0
 
 Every run is a real `gear run` (Prefect flow, Parquet shards, MLflow), in its own
 process and data dir, ``--jobs`` at a time (one torch thread each). Prints a markdown
@@ -24,11 +25,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def one_run(method: str, seed: int, steps: int, out: Path) -> dict:
+def one_run(env_name: str, method: str, seed: int, steps: int, out: Path) -> dict:
     data_dir = out / f"{method}-s{seed}"
     env = dict(os.environ, GEAR_TORCH_THREADS="1", PREFECT_SERVER_ANALYTICS_ENABLED="false")
     t0 = time.time()
-    proc = subprocess.run([str(ROOT / ".venv/bin/gear"), "run", "--env", "four_rooms", "--method", method,
+    proc = subprocess.run([str(ROOT / ".venv/bin/gear"), "run", "--env", env_name, "--method", method,
                            "--steps", str(steps), "--seed", str(seed), "--data-dir", str(data_dir),
                            "--run-id", f"bench-{method}-s{seed}"], env=env, capture_output=True, text=True)
     wall = time.time() - t0
@@ -37,7 +38,7 @@ def one_run(method: str, seed: int, steps: int, out: Path) -> dict:
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(f"sqlite:///{data_dir.resolve()}/mlflow.db")
-    run = client.search_runs([client.get_experiment_by_name("gear-four_rooms").experiment_id])[0]
+    run = client.search_runs([client.get_experiment_by_name(f"gear-{env_name}").experiment_id])[0]
     hist = sorted(client.get_metric_history(run.info.run_id, "eval_success_rate"), key=lambda m: m.step)
     greedy = sorted(client.get_metric_history(run.info.run_id, "eval_greedy_success_rate"), key=lambda m: m.step)
     late = [m.value for m in hist if m.step >= steps / 3]
@@ -50,21 +51,22 @@ def one_run(method: str, seed: int, steps: int, out: Path) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=30_000)
+    parser.add_argument("--env", default="four_rooms")
+    parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", default=["gear", "huge", "gcsl"])
     parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--out", default=str(ROOT / "bench/results/four_rooms_methods"))
+    parser.add_argument("--out", default=None, help="default: bench/results/<env>_methods")
     args = parser.parse_args()
-    out = Path(args.out)
+    out = Path(args.out or ROOT / f"bench/results/{args.env}_methods")
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(m, s) for m in args.methods for s in args.seeds]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        rows = list(pool.map(lambda job: one_run(job[0], job[1], args.steps, out), jobs))
+        rows = list(pool.map(lambda job: one_run(args.env, job[0], job[1], args.steps, out), jobs))
     for r in rows:
         print(json.dumps(r), flush=True)
     (out / "results.json").write_text(json.dumps(rows, indent=2))
-    print(f"\nFour Rooms, {args.steps} env steps, oracle labels, seeds {args.seeds}\n")
+    print(f"\n{args.env}, {args.steps} env steps, oracle labels, seeds {args.seeds}\n")
     print("| method | final success (mean) | per seed | greedy final (mean) | mean over last 2/3 of checkpoints | labels | wall s |")
     print("|---|---|---|---|---|---|---|")
     for method in args.methods:
