@@ -190,3 +190,9 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
 
     d = make_env(env_name).spec_.state_dim
     assert {f"obs_{k}" for k in range(d)} <= set(shard.columns) and f"obs_{d}" not in shard.columns
+
+
+def test_label_serve_refuses_an_unknown_run(tiny_run, capsys):
+    data_dir, _ = tiny_run
+    assert cli_main(["label", "serve", "--run-id", "nope", "--data-dir", data_dir]) == 2
+    assert "no run 'nope' under" in capsys.readouterr().err
