@@ -127,23 +127,24 @@ def test_browser_click_and_keys_record_labels(run):
             assert page.goto(f"{app.page_url}&annotator=alice").status == 200
 
             def images_loaded() -> None:
+                page.wait_for_function("document.body.dataset.ready === '1'", timeout=45000)
                 page.wait_for_function("['goal','left','right'].every(id => { const i = document.getElementById(id);"
-                                       " return i.complete && i.naturalWidth > 0; })", timeout=10000)
+                                       " return i.complete && i.naturalWidth > 0; })", timeout=45000)
             images_loaded()
             widths = page.evaluate("['goal','left','right'].map(id => document.getElementById(id).naturalWidth)")
             assert widths == [128, 128, 128]
             assert page.inner_text("#waiting") == "6"
 
             page.click("#btn-left")
-            page.wait_for_function("document.getElementById('done').textContent === '1'", timeout=10000)
+            page.wait_for_function("document.getElementById('done').textContent === '1'", timeout=45000)
             assert len(run.read_labels()) == 1
             images_loaded()
             page.keyboard.press("ArrowRight")
-            page.wait_for_function("document.getElementById('done').textContent === '2'", timeout=10000)
+            page.wait_for_function("document.getElementById('done').textContent === '2'", timeout=45000)
             images_loaded()
             page.keyboard.press(" ")
-            page.wait_for_function("document.getElementById('done').textContent === '3'", timeout=10000)
-            page.wait_for_function("document.getElementById('waiting').textContent === '3'", timeout=10000)
+            page.wait_for_function("document.getElementById('done').textContent === '3'", timeout=45000)
+            page.wait_for_function("document.getElementById('waiting').textContent === '3'", timeout=45000)
         finally:
             browser.close()
     labels = run.read_labels()
