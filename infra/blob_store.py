@@ -97,7 +97,7 @@ class S3BlobStore:
         self.prefix = prefix.strip("/")
         self.client = client or boto3.client(
             "s3", endpoint_url=endpoint_url,
-            config=Config(retries={"max_attempts": 8, "mode": "adaptive"}),
+            config=Config(signature_version="s3v4", retries={"max_attempts": 8, "mode": "adaptive"}),
         )
         self.retries = retries
         self.url = f"s3://{bucket}/{self.prefix}".rstrip("/")
