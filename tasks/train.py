@@ -23,6 +23,14 @@ from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
 
 
+def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> torch.optim.Adam:
+    """Adam over the model, with the optimiser state of the previous checkpoint if any."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    if checkpoint is not None and checkpoint.get("optimizer"):
+        optimizer.load_state_dict(checkpoint["optimizer"])
+    return optimizer
+
+
 @task(name="train_policy", cache_policy=NO_CACHE, retries=1)
 def train_policy(ctx: RunContext, round_index: int) -> dict:
     store, c = ctx.store, ctx.config
@@ -39,9 +47,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
         ema = copy.deepcopy(policy)
         if ck is not None and ck.get("ema") is not None:
             ema.load_state_dict(ck["ema"])
-    optimizer = torch.optim.Adam(policy.parameters(), lr=c.policy.lr)
-    if ck is not None and ck.get("optimizer"):
-        optimizer.load_state_dict(ck["optimizer"])
+    optimizer = resumed_adam(policy, c.policy.lr, ck)
     buf: Buffer = load_buffer(store, spec.state_dim, upto_shard=round_index)
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
@@ -69,9 +75,7 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
     model, ck = load_latest_proximity(ctx, upto_round=round_index - 1, with_checkpoint=True)
     if model is None:
         model = ProximityModel(spec.low, spec.high, c.proximity, ctx.seed_for("proximity-init", 0))
-    optimizer = torch.optim.Adam(model.parameters(), lr=c.proximity.lr)
-    if ck is not None and ck.get("optimizer"):
-        optimizer.load_state_dict(ck["optimizer"])
+    optimizer = resumed_adam(model, c.proximity.lr, ck)
     torch.manual_seed(ctx.seed_for("proximity-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("proximity", round_index))
     metrics = bt_train(model, optimizer, s_i, s_j, goals, y, c.proximity, rng)
