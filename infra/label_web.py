@@ -28,7 +28,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 from typing import Callable
 from urllib.parse import parse_qs, urlparse
@@ -36,6 +36,7 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 import pandas as pd
 
+from infra.background_http import BackgroundHTTPServer
 from infra.label_images import PairImages, store_images
 from infra.label_sources import HarvestReport
 from infra.shards import RunStore, df_to_parquet_bytes, parquet_bytes_to_df
@@ -263,50 +264,28 @@ class _Handler(BaseHTTPRequestHandler):
                                                     "waiting": queue.waiting()})
 
 
-class LabelWebServer:
+class LabelWebServer(BackgroundHTTPServer):
     """The labelling app in a daemon thread; ``page_url`` is what to open in a browser."""
+
+    handler = _Handler
+    thread_name = "label-web"
+    not_started = "the labelling page is not started; call start() first"
 
     def __init__(self, run_store: RunStore, token: str, host: str = "127.0.0.1", port: int = 0,
                  lease_s: float = 120.0, rng: np.random.Generator | None = None) -> None:
         if not isinstance(token, str) or len(token) < 8:
             raise ValueError("the labelling page needs a token of at least 8 characters "
                              "(e.g. python -c 'import secrets; print(secrets.token_urlsafe(16))')")
+        super().__init__(host, port)
         self.queue = LabelQueue(run_store, lease_s, rng)
-        self.token, self.host, self.port = token, host, port
-        self._httpd: ThreadingHTTPServer | None = None
-        self._thread: threading.Thread | None = None
-
-    @property
-    def url(self) -> str:
-        if self._httpd is None:
-            raise RuntimeError("the labelling page is not started; call start() first")
-        return f"http://{self.host}:{self._httpd.server_address[1]}"
+        self.token = token
 
     @property
     def page_url(self) -> str:
         return f"{self.url}/?token={self.token}"
 
-    def start(self) -> "LabelWebServer":
-        httpd = ThreadingHTTPServer((self.host, self.port), _Handler)
-        httpd.daemon_threads = True
+    def configure(self, httpd) -> None:
         httpd.token, httpd.queue = self.token, self.queue  # type: ignore[attr-defined]
-        self._httpd = httpd
-        self._thread = threading.Thread(target=httpd.serve_forever, name="label-web", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        if self._httpd is not None:
-            self._httpd.shutdown()
-            self._httpd.server_close()
-            self._thread.join(timeout=5)
-            self._httpd = None
-
-    def __enter__(self) -> "LabelWebServer":
-        return self.start() if self._httpd is None else self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
 
 def serve(run_store: RunStore, token: str, host: str = "127.0.0.1", port: int = 0, lease_s: float = 120.0,

@@ -36,8 +36,10 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import Any, Callable
+
+from infra.background_http import BackgroundHTTPServer
 
 log = logging.getLogger(__name__)
 
@@ -500,42 +502,19 @@ class _Handler(BaseHTTPRequestHandler):
         self.wfile.write(data)
 
 
-class LocalMTurkServer:
+class LocalMTurkServer(BackgroundHTTPServer):
     """The backend behind an HTTP server on 127.0.0.1 in a daemon thread."""
+
+    handler = _Handler
+    thread_name = "local-mturk"
+    not_started = "the local MTurk server is not started; call start() first"
 
     def __init__(self, backend: MTurkBackend | None = None, host: str = "127.0.0.1", port: int = 0) -> None:
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError(f"the local MTurk server listens on loopback only, got host {host!r}")
+        super().__init__(host, port)
         self.backend = backend or MTurkBackend()
-        self.host, self.port = host, port
-        self._httpd: ThreadingHTTPServer | None = None
-        self._thread: threading.Thread | None = None
 
-    @property
-    def url(self) -> str:
-        if self._httpd is None:
-            raise RuntimeError("the local MTurk server is not started; call start() first")
-        return f"http://{self.host}:{self._httpd.server_address[1]}"
-
-    def start(self) -> "LocalMTurkServer":
-        httpd = ThreadingHTTPServer((self.host, self.port), _Handler)
-        httpd.daemon_threads = True
+    def configure(self, httpd) -> None:
         httpd.backend = self.backend  # type: ignore[attr-defined]
         httpd.model = _service_model()  # type: ignore[attr-defined]
-        self._httpd = httpd
-        self._thread = threading.Thread(target=httpd.serve_forever, name="local-mturk", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        if self._httpd is not None:
-            self._httpd.shutdown()
-            self._httpd.server_close()
-            self._thread.join(timeout=5)
-            self._httpd = None
-
-    def __enter__(self) -> "LocalMTurkServer":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()

@@ -1,0 +1,52 @@
+"""A ThreadingHTTPServer in a daemon thread, with start / stop / context manager:
+the lifecycle the labelling page and the local MTurk server share."""
+
+from __future__ import annotations
+
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+
+class BackgroundHTTPServer:
+    """Subclasses set ``handler`` and ``thread_name`` and put what their handler needs
+    on the server object in ``configure``."""
+
+    handler: type[BaseHTTPRequestHandler]
+    thread_name = "http"
+    not_started = "the server is not started; call start() first"
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self._httpd: ThreadingHTTPServer | None = None
+        self._thread: threading.Thread | None = None
+
+    def configure(self, httpd: ThreadingHTTPServer) -> None:
+        """Attach the state the handler reads from ``self.server``."""
+
+    @property
+    def url(self) -> str:
+        if self._httpd is None:
+            raise RuntimeError(self.not_started)
+        return f"http://{self.host}:{self._httpd.server_address[1]}"
+
+    def start(self):
+        httpd = ThreadingHTTPServer((self.host, self.port), self.handler)
+        httpd.daemon_threads = True
+        self.configure(httpd)
+        self._httpd = httpd
+        self._thread = threading.Thread(target=httpd.serve_forever, name=self.thread_name, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if self._httpd is not None:
+            self._httpd.shutdown()
+            self._httpd.server_close()
+            self._thread.join(timeout=5)
+            self._httpd = None
+
+    def __enter__(self):
+        return self.start() if self._httpd is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
