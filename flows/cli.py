@@ -24,7 +24,9 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _set_quiet_defaults() -> None:
+def set_quiet_defaults() -> None:
+    """Environment defaults of every entry point (CLI, tests): quiet Prefect, a patient
+    start of its temporary server, no analytics, EGL for MuJoCo. Set values win."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
@@ -143,7 +145,7 @@ def cmd_label_serve(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _set_quiet_defaults()
+    set_quiet_defaults()
     args = build_parser().parse_args(argv)
     try:
         if args.command == "run":

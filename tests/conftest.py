@@ -2,12 +2,10 @@
 
 import os
 
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
-os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
-os.environ.setdefault("MUJOCO_GL", "egl")
+from flows.cli import set_quiet_defaults
+
+set_quiet_defaults()
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 os.environ.setdefault("GEAR_TORCH_THREADS", "2")
 
 import pytest  # noqa: E402
@@ -20,3 +18,12 @@ def prefect_harness():
 
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint():
+    """moto's S3 server on 127.0.0.1 for the whole session; tests make their own buckets."""
+    from tests.s3_server import moto_s3_server
+
+    with moto_s3_server() as url:
+        yield url

@@ -18,16 +18,10 @@ from infra.mturk_protocol import QUESTION_XML_LIMIT, parse_question_html
 from infra.mturk_server import LocalMTurkServer, MTurkBackend
 from infra.shards import RunStore, labels_to_arrays, parquet_bytes_to_df
 from infra.simulated_workers import StoreEyes, make_workforce, work_all
-from tests.s3_server import moto_s3_server, mturk_client, s3_store
+from tests.s3_server import mturk_client, s3_store
 
 logging.getLogger("werkzeug").setLevel(logging.ERROR)
 ENV = make_env("four_rooms")
-
-
-@pytest.fixture(scope="module")
-def s3_endpoint():
-    with moto_s3_server() as url:
-        yield url
 
 
 @pytest.fixture()

@@ -20,17 +20,11 @@ from infra.mturk_protocol import (MAX_FREE_TEXT_CHARS, QuestionView, answers_xml
                                   parse_answers, wrap_html_question)
 from infra.mturk_server import LocalMTurkServer
 from infra.shards import RunStore
-from tests.s3_server import moto_s3_server, mturk_client, s3_store
+from tests.s3_server import mturk_client, s3_store
 from tests.test_mturk import make_pairs
 
 logging.getLogger("werkzeug").setLevel(logging.ERROR)
 ENV = make_env("four_rooms")
-
-
-@pytest.fixture(scope="module")
-def s3_endpoint():
-    with moto_s3_server() as url:
-        yield url
 
 
 @pytest.fixture()

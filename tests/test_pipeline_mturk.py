@@ -15,15 +15,16 @@ from flows.gear_flow import gear_run_flow
 from infra.mturk_server import LocalMTurkServer
 from infra.simulated_workers import StoreEyes, make_workforce, work_all
 from infra.tracking import client_for, download_bytes
-from tests.s3_server import moto_s3_server, s3_store
+from tests.s3_server import s3_store
 from tests.test_flow import _overrides
 
 SECRET = "SECRETpipeline/key+4242ZZ"
 
 
 @pytest.fixture()
-def crowd(monkeypatch):
-    with moto_s3_server() as s3_url, LocalMTurkServer() as mturk:
+def crowd(monkeypatch, s3_endpoint):
+    s3_url = s3_endpoint
+    with LocalMTurkServer() as mturk:
         images = s3_store(s3_url, bucket="gear-pipeline-images")
         for k, v in {"AWS_ACCESS_KEY_ID": "AKIAPIPELINETEST0001", "AWS_SECRET_ACCESS_KEY": SECRET,
                      "AWS_DEFAULT_REGION": "us-east-1", "GEAR_MTURK_ENDPOINT": mturk.url,

@@ -6,13 +6,7 @@ import pytest
 
 from infra.blob_store import LocalBlobStore, open_store
 from infra.shards import RunStore, labels_to_arrays
-from tests.s3_server import moto_s3_server, s3_store
-
-
-@pytest.fixture(scope="module")
-def s3_endpoint():
-    with moto_s3_server() as endpoint:
-        yield endpoint
+from tests.s3_server import s3_store
 
 
 @pytest.fixture(params=["local", "s3"])
