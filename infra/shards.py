@@ -62,6 +62,7 @@ class RunStore:
         self.store = store
         self.run_id = _check_name("run id", run_id)
         self.base = f"runs/{run_id}"
+        self._label_ids: dict[str, set[str]] = {}  # label shard key -> its ids (shards are immutable)
 
     # ---- run state ----------------------------------------------------------------
     def read_state(self) -> dict | None:
@@ -120,7 +121,7 @@ class RunStore:
         if labels.empty:
             return None
         validate_labels(labels)
-        known = set(self.read_labels()["label_id"]) if self.label_keys() else set()
+        known = self.known_label_ids()
         fresh = labels[~labels["label_id"].isin(known)].drop_duplicates("label_id")
         if fresh.empty:
             return None
@@ -128,7 +129,17 @@ class RunStore:
         if self.store.exists(key):
             raise FileExistsError(f"label shard {name!r} exists already in run {self.run_id}")
         self.store.put_bytes(key, df_to_parquet_bytes(fresh[list(LABEL_COLUMNS)]))
+        self._label_ids[key] = set(fresh["label_id"])
         return key
+
+    def known_label_ids(self) -> set[str]:
+        """Every stored label id; reads only the label shards this object has not seen
+        (a labelling page writes a shard per answer, so re-reading all would be quadratic)."""
+        for key in self.label_keys():
+            if key not in self._label_ids:
+                ids = pq.read_table(io.BytesIO(self.store.get_bytes(key)), columns=["label_id"]).column(0)
+                self._label_ids[key] = set(ids.to_pylist())
+        return set().union(*self._label_ids.values()) if self._label_ids else set()
 
     def label_keys(self) -> list[str]:
         return [k for k in self.store.list(f"{self.base}/labels/") if k.endswith(".parquet")]
