@@ -27,12 +27,12 @@ def collect(ctx: RunContext, round_index: int) -> dict:
     """Explores ``round_steps`` env steps with the latest checkpoints and writes shard
     ``round_index``. Idempotent: a shard already written is not collected again."""
     store = ctx.store
-    spec = ctx.make_env().spec_
     if round_index in store.shard_ids():
         df = store.read_shard(round_index)
         return {"shard_id": round_index, "rows": len(df), "skipped": True, "metrics": {}}
     configure_torch()
     env = ctx.make_env()
+    spec = env.spec_
     rng = np.random.default_rng(ctx.seed_for("collect", round_index))
     previous = [i for i in store.shard_ids() if i < round_index]
     if previous:

@@ -65,8 +65,10 @@ def label_request(ctx: RunContext, round_index: int) -> dict:
         return {"requested": 0, "skipped": True}
     if request_id in store.request_ids():
         return {"requested": 0, "skipped": True}
-    already = sum(len(store.read_request(r)) for r in store.request_ids())
-    n = c.labels_per_round if c.max_labels == 0 else max(0, min(c.labels_per_round, c.max_labels - already))
+    n = c.labels_per_round
+    if c.max_labels:  # only a capped run needs the count of what it asked so far
+        already = sum(len(store.read_request(r)) for r in store.request_ids())
+        n = max(0, min(n, c.max_labels - already))
     if n == 0:
         return {"requested": 0, "skipped": True}
     pairs = comparison_pairs(ctx, round_index, n)
