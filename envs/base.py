@@ -39,6 +39,13 @@ class EnvSpec:
     density_bins: cells per state dimension for the tabular density.
     forward_goal / backward_goal: the task goal and the initial state the agent
         alternates between.
+    periodic_dims: dimensions that are angles, whose low and high bounds are the same
+        pose (LoCoBot's heading); networks see them as (cos, sin), so that a heading
+        just under +pi and one just over -pi look alike.
+    goal_dims: the dimensions of a goal that its success test reads (empty: all).
+        Policies and proximity models are conditioned on these alone: a LoCoBot goal
+        is a place, and a relabelled goal's heading (whatever the robot happened to
+        face there) would otherwise be one more target the policy must hit.
     """
 
     name: str
@@ -53,6 +60,8 @@ class EnvSpec:
     forward_goal: tuple[float, ...]
     backward_goal: tuple[float, ...]
     action_names: tuple[str, ...] = field(default=())
+    periodic_dims: tuple[int, ...] = field(default=())
+    goal_dims: tuple[int, ...] = field(default=())
 
     def __post_init__(self) -> None:
         d = len(self.state_low)
@@ -64,12 +73,26 @@ class EnvSpec:
         ):
             if len(value) != d:
                 raise ValueError(f"EnvSpec {self.name!r}: {label} has {len(value)} entries, state has {d}")
+        if any(not 0 <= i < d for i in self.periodic_dims):
+            raise ValueError(f"EnvSpec {self.name!r}: periodic_dims {self.periodic_dims} must index the {d} state dims")
+        if any(not 0 <= i < d for i in self.goal_dims):
+            raise ValueError(f"EnvSpec {self.name!r}: goal_dims {self.goal_dims} must index the {d} state dims")
         if self.n_actions < 2:
             raise ValueError(f"EnvSpec {self.name!r}: n_actions must be >= 2, got {self.n_actions}")
 
     @property
     def state_dim(self) -> int:
         return len(self.state_low)
+
+    @property
+    def network_layout(self) -> dict[str, tuple[int, ...]]:
+        """Keyword arguments of the goal-conditioned networks (policy, proximity)."""
+        return {"periodic_dims": self.periodic_dims, "goal_dims": self.goal_dims}
+
+    @property
+    def goal_index(self) -> np.ndarray:
+        """Indices of the goal dimensions the success test reads."""
+        return np.asarray(self.goal_dims or range(self.state_dim), dtype=np.int64)
 
     @property
     def low(self) -> np.ndarray:

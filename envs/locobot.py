@@ -74,6 +74,8 @@ LOCOBOT_SPEC = EnvSpec(
     forward_goal=(-2.25, 1.25, 0.5),
     backward_goal=(2.0, -1.0, 0.0),
     action_names=ACTION_NAMES,
+    periodic_dims=(2,),
+    goal_dims=(0, 1),
 )
 
 

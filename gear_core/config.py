@@ -88,13 +88,18 @@ class ProximityConfig:
 class DensityConfig:
     """Tabular reachability density over (state, later state) cell pairs.
     window: the farthest a "later state" lies after its step (stored steps).
-    threshold: epsilon, the pair count at which a candidate counts as reachable."""
+    threshold: epsilon, the pair count at which a candidate counts as reachable.
+    bins: cells per state dimension; empty takes the env's ``density_bins``."""
 
     window: int = 20
     threshold: float = 5.0
+    bins: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         _positive("DensityConfig", window=self.window, threshold=self.threshold)
+        object.__setattr__(self, "bins", tuple(self.bins))
+        if any(not isinstance(b, int) or b <= 0 for b in self.bins):
+            raise ValueError(f"DensityConfig.bins must be positive integers (one per state dimension), got {self.bins!r}")
 
 
 @dataclass(frozen=True)
@@ -107,7 +112,8 @@ class ExplorationConfig:
     temperature of the policy during collection (0 = greedy). epsilon: probability
     of a uniformly random action during collection. goal_as_candidate: gear also
     offers the episode's goal itself as a candidate, so it is commanded directly
-    whenever the density says it is reachable from where the robot is."""
+    whenever the density says it is reachable from where the robot is.
+    episode_length: steps one goal is commanded before it flips; 0 takes the env's."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -117,8 +123,11 @@ class ExplorationConfig:
     action_temperature: float = 0.3
     epsilon: float = 0.05
     goal_as_candidate: bool = False
+    episode_length: int = 0
 
     def __post_init__(self) -> None:
+        if self.episode_length < 0:
+            raise ValueError(f"ExplorationConfig.episode_length must be >= 0 (0: the env's), got {self.episode_length}")
         _positive("ExplorationConfig", subgoal_every=self.subgoal_every, n_candidates=self.n_candidates,
                   stop_window=self.stop_window, temperature=self.temperature)
         if self.random_steps < 0 or self.action_temperature < 0 or not 0 <= self.epsilon <= 1:

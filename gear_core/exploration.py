@@ -136,6 +136,8 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
     stats = ExplorationStats()
     carry = ExplorerCarry(carry.direction, carry.episode)
     steps = 0
+    episode_length = config.episode_length or spec.episode_length
+    goal_index = spec.goal_index
     while steps < n_steps:
         goal = env.forward_goal if carry.direction == 0 else env.backward_goal
         env.set_goal(goal)
@@ -144,7 +146,7 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
         subgoal: np.ndarray | None = goal
         need_subgoal = True
         t = 0
-        while t < spec.episode_length and steps < n_steps:
+        while t < episode_length and steps < n_steps:
             s = env.state
             if policy is not None and random_left == 0 and (need_subgoal or t % config.subgoal_every == 0):
                 subgoal = choose_subgoal(method, s, goal, candidates, proximity, density, density_threshold,
@@ -172,7 +174,7 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
             if info["is_success"]:
                 stats.goals_reached += 1
                 break
-            if policy is not None and not is_random and np.linalg.norm(s2 - subgoal) < spec.success_threshold:
+            if policy is not None and not is_random and np.linalg.norm((s2 - subgoal)[goal_index]) < spec.success_threshold:
                 stats.subgoals_reached += 1
                 need_subgoal = True
             if (policy is not None and random_left == 0 and len(history) > config.stop_window

@@ -28,17 +28,24 @@ class FourierFeatures(nn.Module):
 
 
 class GoalConditionedMLP(nn.Module):
-    """f(s, g): normalises s and g to [-1, 1] with the env's bounds, encodes them with
-    Fourier features and maps them through a ReLU MLP (orthogonal init) to ``out_dim``."""
+    """f(s, g): normalises s and g to [-1, 1] with the env's bounds (a periodic
+    dimension, whose bounds are one turn, becomes its cos and sin), keeps of g only
+    ``goal_dims`` (all when empty), encodes them with Fourier features and maps them
+    through a ReLU MLP (orthogonal init) to ``out_dim``."""
 
     def __init__(self, state_low: np.ndarray, state_high: np.ndarray, out_dim: int, config: NetworkConfig,
-                 seed: int) -> None:
+                 seed: int, periodic_dims: tuple[int, ...] = (), goal_dims: tuple[int, ...] = ()) -> None:
         super().__init__()
         gen = torch.Generator().manual_seed(int(seed))
         d = len(state_low)
         self.register_buffer("center", torch.tensor((np.asarray(state_high) + np.asarray(state_low)) / 2, dtype=torch.float32))
         self.register_buffer("half_range", torch.tensor(np.maximum((np.asarray(state_high) - np.asarray(state_low)) / 2, 1e-6), dtype=torch.float32))
-        in_dim = 2 * d
+        periodic = sorted(set(int(i) for i in periodic_dims))
+        self._periodic = periodic
+        goal_keep = sorted(set(int(i) for i in goal_dims)) or list(range(d))
+        self._goal_dims = goal_keep
+        self.full_goal = len(goal_keep) == d
+        in_dim = d + len(periodic) + len(goal_keep) + len(set(goal_keep) & set(periodic))
         layers: list[nn.Module] = []
         if config.fourier_scale > 0:
             layers.append(FourierFeatures(in_dim, config.fourier_scale, gen))
@@ -55,10 +62,20 @@ class GoalConditionedMLP(nn.Module):
         layers.append(head)
         self.net = nn.Sequential(*layers)
 
+    def encode(self, x: torch.Tensor, dims: list[int] | None = None) -> torch.Tensor:
+        """Normalised x; periodic dims as (cos, sin); only ``dims`` (default all)."""
+        z = (x - self.center) / self.half_range
+        keep = range(z.shape[-1]) if dims is None else dims
+        linear = [i for i in keep if i not in self._periodic]
+        periodic = [i for i in keep if i in self._periodic]
+        if not periodic and dims is None:
+            return z
+        angle = math.pi * z[..., periodic]
+        return torch.cat([z[..., linear], torch.cos(angle), torch.sin(angle)], dim=-1)
+
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        s = (states - self.center) / self.half_range
-        g = (goals - self.center) / self.half_range
-        return self.net(torch.cat([s, g], dim=-1))
+        g = self.encode(goals, None if self.full_goal else self._goal_dims)
+        return self.net(torch.cat([self.encode(states), g], dim=-1))
 
 
 def _orthogonal(layer: nn.Linear, gen: torch.Generator, gain: float) -> None:

@@ -12,10 +12,11 @@ from gear_core.relabel import hindsight_indices, relabel_batch, stream_ends
 
 
 class GoalPolicy(nn.Module):
-    def __init__(self, state_low, state_high, n_actions: int, config: PolicyConfig, seed: int) -> None:
+    def __init__(self, state_low, state_high, n_actions: int, config: PolicyConfig, seed: int,
+                 periodic_dims: tuple[int, ...] = (), goal_dims: tuple[int, ...] = ()) -> None:
         super().__init__()
         self.n_actions = n_actions
-        self.model = GoalConditionedMLP(state_low, state_high, n_actions, config.network, seed)
+        self.model = GoalConditionedMLP(state_low, state_high, n_actions, config.network, seed, periodic_dims, goal_dims)
 
     def logits(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         return self.model(states, goals)

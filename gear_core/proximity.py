@@ -20,9 +20,10 @@ from gear_core.networks import GoalConditionedMLP, as_tensor
 
 
 class ProximityModel(nn.Module):
-    def __init__(self, state_low, state_high, config: ProximityConfig, seed: int) -> None:
+    def __init__(self, state_low, state_high, config: ProximityConfig, seed: int,
+                 periodic_dims: tuple[int, ...] = (), goal_dims: tuple[int, ...] = ()) -> None:
         super().__init__()
-        self.model = GoalConditionedMLP(state_low, state_high, 1, config.network, seed)
+        self.model = GoalConditionedMLP(state_low, state_high, 1, config.network, seed, periodic_dims, goal_dims)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         return self.model(states, goals).squeeze(-1)

@@ -52,7 +52,7 @@ def policy_from_bytes(data: bytes, config: PolicyConfig | None = None, weights: 
     spec = make_env(ck["env"]).spec_
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     cfg = PolicyConfig(network=net) if config is None else config
-    policy = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, int(ck["seed"]))
+    policy = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, int(ck["seed"]), **spec.network_layout)
     use_ema = weights == "acting" and ck.get("ema") is not None
     policy.load_state_dict(ck["ema"] if use_ema else ck["model"])
     policy.eval()
@@ -70,7 +70,7 @@ def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
         raise ValueError(f"not a proximity checkpoint (kind={ck.get('kind')!r})")
     spec = make_env(ck["env"]).spec_
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
-    model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]))
+    model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]), **spec.network_layout)
     model.load_state_dict(ck["model"])
     model.eval()
     return model, ck

@@ -41,7 +41,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     spec = ctx.make_env().spec_
     policy, ck = load_latest_policy(ctx, upto_round=round_index - 1, with_checkpoint=True, weights="trained")
     if policy is None:
-        policy = GoalPolicy(spec.low, spec.high, spec.n_actions, c.policy, ctx.seed_for("policy-init", 0))
+        policy = GoalPolicy(spec.low, spec.high, spec.n_actions, c.policy, ctx.seed_for("policy-init", 0),
+                            **spec.network_layout)
     ema = None
     if c.policy.ema_decay > 0:
         ema = copy.deepcopy(policy)
@@ -74,7 +75,7 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
     spec = ctx.make_env().spec_
     model, ck = load_latest_proximity(ctx, upto_round=round_index - 1, with_checkpoint=True)
     if model is None:
-        model = ProximityModel(spec.low, spec.high, c.proximity, ctx.seed_for("proximity-init", 0))
+        model = ProximityModel(spec.low, spec.high, c.proximity, ctx.seed_for("proximity-init", 0), **spec.network_layout)
     optimizer = resumed_adam(model, c.proximity.lr, ck)
     torch.manual_seed(ctx.seed_for("proximity-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("proximity", round_index))
@@ -95,7 +96,7 @@ def train_density(ctx: RunContext, round_index: int) -> dict:
     spec = ctx.make_env().spec_
     density, counted = load_latest_density(ctx, upto_round=round_index - 1, with_counted=True)
     if density is None:
-        density, counted = TabularDensity(spec.low, spec.high, spec.density_bins), []
+        density, counted = TabularDensity(spec.low, spec.high, c.density.bins or spec.density_bins), []
     new = [i for i in store.shard_ids() if i <= round_index and i not in set(counted)]
     added = 0
     for i in new:

@@ -213,3 +213,61 @@ def test_ema_update_moves_towards_the_trained_weights():
         b.weight.fill_(1.0)
     ema_update(a, b, 0.9)
     assert torch.allclose(a.weight, torch.full_like(a.weight, 0.1))
+
+
+# ---- input layout of the goal-conditioned networks ----------------------------------------
+def test_periodic_heading_is_continuous_across_the_wrap_and_goal_heading_is_ignored():
+    spec = make_env("locobot").spec_
+    assert spec.periodic_dims == (2,) and spec.goal_dims == (0, 1)
+    cfg = PolicyConfig()
+    pol = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, seed=0, **spec.network_layout)
+    plain = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, seed=0)
+    s = torch.tensor([[0.5, 0.2, 0.999], [0.5, 0.2, -0.999]])
+    g = torch.tensor([[1.0, 1.0, 0.3], [1.0, 1.0, -0.7]])
+    with torch.no_grad():
+        a, b = pol.logits(s, g)
+        pa, pb = plain.logits(s, g)
+    # 0.36 degrees apart: the same pose to the periodic encoding, two ends of the range to the plain one
+    assert (pa - pb).abs().max() > 100 * (a - b).abs().max()
+    # a goal's heading is not an input at all
+    with torch.no_grad():
+        g2 = g.clone()
+        g2[:, 2] = torch.tensor([0.9, 0.1])
+        assert torch.equal(pol.logits(s, g), pol.logits(s, g2))
+    prox = ProximityModel(spec.low, spec.high, ProximityConfig(), seed=0, **spec.network_layout)
+    d = prox.distance(np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.1]]), np.array([[1.0, 1.0, 0.3], [1.0, 1.0, -0.8]]))
+    assert d[0] == pytest.approx(d[1], rel=1e-5)
+
+
+def test_four_rooms_layout_is_the_plain_encoding():
+    spec = make_env("four_rooms").spec_
+    assert spec.network_layout == {"periodic_dims": (), "goal_dims": ()}
+    assert spec.goal_index.tolist() == [0, 1]
+    net = GoalPolicy(spec.low, spec.high, spec.n_actions, PolicyConfig(), seed=0).model
+    x = torch.tensor([[0.3, -0.6]])
+    assert torch.equal(net.encode(x), (x - net.center) / net.half_range)
+
+
+def test_episode_length_override_sets_how_long_a_goal_is_commanded():
+    env = make_env("four_rooms")
+    env.reset(seed=0)
+    cfg = ExplorationConfig(random_steps=20, epsilon=0.0, episode_length=30)
+    _, carry, _ = explore(env, 90, "gcsl", _AlwaysNoop(), None, None, 5.0, None, cfg,
+                          np.random.default_rng(0), ExplorerCarry())
+    assert carry.episode == 3  # 90 steps of 30-step episodes, not one and a bit of the env's 100
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"bins": (12, 0, 6)}, r"DensityConfig.bins must be positive integers .* got \(12, 0, 6\)"),
+    ({"bins": (1.5, 2)}, "DensityConfig.bins must be positive integers"),
+])
+def test_bad_density_bins_are_a_clear_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        DensityConfig(**kwargs)
+
+
+def test_density_bins_override_roundtrips_and_lists_become_tuples():
+    c = RunConfig(env="locobot", density=DensityConfig(bins=[12, 8, 6]))
+    assert c.density.bins == (12, 8, 6)
+    assert RunConfig.from_dict(c.to_dict()) == c
+    assert c.to_params()["density.bins"] == "(12, 8, 6)"
