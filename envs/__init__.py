@@ -26,6 +26,13 @@ def make_env(name: str) -> GoalEnv:
     return _REGISTRY[name]()
 
 
+def env_spec(name: str) -> EnvSpec:
+    """The static facts of env ``name`` (without building it when its class says them)."""
+    _load_builtin()
+    spec = getattr(_REGISTRY.get(name), "spec_", None)
+    return spec if isinstance(spec, EnvSpec) else make_env(name).spec_
+
+
 def _load_builtin() -> None:
     if _REGISTRY:
         return
@@ -38,4 +45,4 @@ def _load_builtin() -> None:
         pass
 
 
-__all__ = ["EnvSpec", "GoalEnv", "available_envs", "make_env", "register"]
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "make_env", "register"]

@@ -46,7 +46,7 @@ from tasks.train import train_density, train_policy, train_proximity
 def build_config(env: str, method: str, labeler: str, steps: int, seed: int, overrides: dict | None) -> RunConfig:
     """A RunConfig from flow parameters; ``overrides`` sets any other top-level field
     or a nested one with a dotted key (``{"policy.updates_per_round": 100}``)."""
-    from envs import available_envs
+    from envs import available_envs, env_spec
 
     if env not in available_envs():
         raise ValueError(f"unknown env {env!r}; accepted: {', '.join(available_envs())}")
@@ -62,6 +62,10 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
             config = replace(config, **{parts[0]: replace(sub, **{parts[1]: value})})
         else:
             raise ValueError(f"unknown config field {key!r}")
+    state_dim = env_spec(env).state_dim
+    if config.density.bins and len(config.density.bins) != state_dim:
+        raise ValueError(f"density.bins {config.density.bins} must give one count per state dimension "
+                         f"of {env} ({state_dim}), or be empty for the env's own")
     return config
 
 

@@ -126,6 +126,10 @@ def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, c
     with pytest.raises(SystemExit):
         cli_main(["run", "--steps", "-10"])
     assert "-10 is not accepted: the step budget must be a positive integer" in capsys.readouterr().err
+    assert cli_main(["run", "--env", "locobot", "--set", "density.bins=[12,8]", "--data-dir", str(tmp_path)]) == 2
+    assert "density.bins (12, 8) must give one count per state dimension of locobot (3)" in capsys.readouterr().err
+    assert cli_main(["run", "--set", "exploration.episode_length=-3", "--data-dir", str(tmp_path)]) == 2
+    assert "ExplorationConfig.episode_length must be >= 0 (0: the env's), got -3" in capsys.readouterr().err
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     assert cli_main(["run", "--data-dir", str(blocker / "data")]) == 2
