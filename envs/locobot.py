@@ -25,9 +25,14 @@ field on a 0.05 m grid (8-connected; fields precomputed once), see
 
 rho_0: the start (2, -1) plus uniform noise of +-0.05 m in x and y, heading uniform in
 (1, 29) deg. Rotations are exact multiples of 30 deg, so every heading the robot can
-reach is ``k * 30 deg + theta_0`` and falls strictly inside one of the density's 12
-heading bins of 30 deg (their edges are the multiples of 30 deg): one heading direction,
-one bin, never split by noise around an edge.
+reach is ``k * 30 deg + theta_0`` and falls strictly inside one of the density's 6
+heading bins of 60 deg (their edges are multiples of 60 deg): a heading is never split
+between two bins by noise around an edge. The density's cells are 0.5 x 0.5 m x 60 deg
+(12 x 8 x 6): with the finer 30 x 20 x 12 cells, 18k steps of data left about 1% of the
+candidates "reachable" and GEAR explored at random nearly all the time.
+
+Networks see the heading as (cos, sin) (``periodic_dims``) and a goal as its (x, y)
+alone (``goal_dims``): success and the oracle ignore the heading.
 """
 
 from __future__ import annotations
@@ -70,7 +75,7 @@ LOCOBOT_SPEC = EnvSpec(
     eval_horizon=120,
     success_threshold=0.25,
     stop_threshold=0.25,
-    density_bins=(30, 20, 12),
+    density_bins=(12, 8, 6),
     forward_goal=(-2.25, 1.25, 0.5),
     backward_goal=(2.0, -1.0, 0.0),
     action_names=ACTION_NAMES,

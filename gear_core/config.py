@@ -113,7 +113,9 @@ class ExplorationConfig:
     of a uniformly random action during collection. goal_as_candidate: gear also
     offers the episode's goal itself as a candidate, so it is commanded directly
     whenever the density says it is reachable from where the robot is.
-    episode_length: steps one goal is commanded before it flips; 0 takes the env's."""
+    episode_length: steps one goal is commanded before it flips; 0 takes the env's.
+    cut_stalled: after a stop, the ``stop_window - 1`` steps that led to it are not
+        stored (the GEAR code's cut)."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -124,6 +126,7 @@ class ExplorationConfig:
     epsilon: float = 0.05
     goal_as_candidate: bool = False
     episode_length: int = 0
+    cut_stalled: bool = True
 
     def __post_init__(self) -> None:
         if self.episode_length < 0:

@@ -10,8 +10,11 @@ early when its goal is reached. Within an episode, every k steps a sub-goal is c
   where the robot is; when none is, the robot explores at random for H steps.
 
 The policy is commanded the sub-goal. When it "stops" (moved less than the env's stop
-threshold over the last ``stop_window`` steps) it takes H random actions. Steps that
-did not move the robot are not stored (redundant states).
+threshold over the last ``stop_window`` steps) it takes H random actions, and the last
+``stop_window - 1`` steps before the stop are not stored (the GEAR code's cut: steps
+that went nowhere, e.g. turning back and forth, would otherwise be relabelled as the way
+to wherever the robot went next). Steps that did not move the robot are not stored
+either (redundant states).
 
 Everything the loop needs comes in as arguments (env, models, candidates, rng); it
 returns the steps it took as arrays plus the carry to continue from next time.
@@ -82,9 +85,17 @@ class _Recorder:
         "state", "action", "next_state", "goal", "subgoal", "direction", "random", "episode", "step",
         "oracle_distance", "success")})
 
+    stalled: list[bool] = field(default_factory=list)
+
     def add(self, **kw) -> None:
         for k, v in kw.items():
             self.rows[k].append(v)
+        self.stalled.append(False)
+
+    def mark_stalled(self, n: int) -> None:
+        """The last ``n`` steps went nowhere: they are not stored."""
+        for i in range(max(0, len(self.stalled) - n), len(self.stalled)):
+            self.stalled[i] = True
 
     def arrays(self) -> dict[str, np.ndarray]:
         d = self.state_dim
@@ -180,6 +191,8 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
             if (policy is not None and random_left == 0 and len(history) > config.stop_window
                     and np.linalg.norm(history[-1 - config.stop_window] - s2) < spec.stop_threshold):
                 stats.stops += 1
+                if config.cut_stalled:
+                    rec.mark_stalled(config.stop_window - 1)
                 random_left = config.random_steps
                 history = [s2]
         carry.direction ^= 1
@@ -187,7 +200,8 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
         stats.episodes += 1
     out = rec.arrays()
     moved = np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9
+    keep = moved & ~np.asarray(rec.stalled, dtype=bool)
     stats.steps_taken = len(moved)
-    stats.steps_stored = int(moved.sum())
-    out = {k: v[moved] for k, v in out.items()}
+    stats.steps_stored = int(keep.sum())
+    out = {k: v[keep] for k, v in out.items()}
     return out, carry, stats

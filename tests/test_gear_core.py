@@ -271,3 +271,33 @@ def test_density_bins_override_roundtrips_and_lists_become_tuples():
     assert c.density.bins == (12, 8, 6)
     assert RunConfig.from_dict(c.to_dict()) == c
     assert c.to_params()["density.bins"] == "(12, 8, 6)"
+
+
+class _BackAndForth:
+    """Right, left, right, left...: moves every step and goes nowhere."""
+
+    def __init__(self):
+        self.t = 0
+
+    def act(self, states, goals, rng, temperature=0.0):
+        self.t += 1
+        return np.full(len(np.atleast_2d(states)), 1 if self.t % 2 else 5, dtype=int)
+
+
+def test_steps_that_led_to_a_stop_are_cut():
+    env = make_env("four_rooms")
+    assert env.spec_.action_names[1] == "E" and env.spec_.action_names[5] == "W"
+    runs = {}
+    for cut in (True, False):
+        env.reset(seed=0, options={"state": np.array([0.3, -0.3])})
+        cfg = ExplorationConfig(random_steps=0, epsilon=0.0, stop_window=10, cut_stalled=cut)
+        runs[cut] = explore(env, 60, "gcsl", _BackAndForth(), None, None, 5.0, None, cfg,
+                            np.random.default_rng(0), ExplorerCarry())
+    (kept, _, st_cut), (full, _, st_full) = runs[True], runs[False]
+    # no random steps after a stop here: a stop every 10 steps, 6 in 60
+    assert st_cut.stops == st_full.stops == 6  # the cut changes what is stored, not what happens
+    assert len(full["action"]) == 60  # every step moved
+    # each stop drops the 9 steps before it: one step of each 10 is kept
+    assert len(kept["action"]) == 60 - 9 * 6
+    assert kept["step"].tolist() == [0, 10, 20, 30, 40, 50]
+    assert st_cut.steps_stored == len(kept["action"]) and st_cut.steps_taken == st_full.steps_taken == 60
