@@ -112,8 +112,10 @@ def test_locobot_headings_from_rho0_never_straddle_a_density_bin_edge(envs):
         for a in rng.choice([ROTATE_CW, ROTATE_CCW], size=30):
             env.step(a)
             turns = np.round((env.state[2] - s0[2]) * 6.0)  # whole 30 deg turns
+            assert spec.density_bins[2] == 6  # 60 deg bins, edges at multiples of 60 deg
             frac = (env.state[2] - spec.low[2]) / (spec.high[2] - spec.low[2]) * spec.density_bins[2]
-            assert int(np.floor(frac)) == int((turns + 6) % 12)  # bin k for heading k*30deg+theta0
+            assert int(np.floor(frac)) == int((turns + 6) % 12) // 2  # heading k*30deg+theta0 is in bin k//2
+            assert 0.9 / 60 < frac - np.floor(frac) < 59.1 / 60  # at least about 1 deg from an edge
 
 
 def test_locobot_forward_moves_exactly_quarter_metre_along_heading(envs):
