@@ -23,6 +23,11 @@ Oracle (GEAR): ``r = max(|puck - finger|, 0.05) + |puck - goal puck|``; success 
 puck is within 0.05 of the goal's puck (the hand's goal position is not part of it).
 rho_0: hand (-0.15, 0.45), puck (-0.15, 0.55), each plus uniform noise of +-0.01 per
 axis (clipped into range).
+
+Density cells: 5 per dimension (the GEAR code's autoregressive density also discretises
+each pusher dimension into 5 bins). With 12 x 6 x 12 x 6 cells about 1% of the
+candidates were "reachable" after 20k steps and GEAR explored at random; with 5 per
+dimension 10-25%.
 """
 
 from __future__ import annotations
@@ -67,7 +72,7 @@ PUSHER_SPEC = EnvSpec(
     eval_horizon=225,
     success_threshold=SUCCESS_RADIUS,
     stop_threshold=0.05,
-    density_bins=(12, 6, 12, 6),
+    density_bins=(5, 5, 5, 5),
     forward_goal=(0.16, 0.68, 0.18, 0.68),
     backward_goal=(-0.15, 0.52, -0.15, 0.5),
     action_names=ACTION_NAMES,
