@@ -40,12 +40,12 @@ class GoalConditionedMLP(nn.Module):
         d = len(state_low)
         self.register_buffer("center", torch.tensor((np.asarray(state_high) + np.asarray(state_low)) / 2, dtype=torch.float32))
         self.register_buffer("half_range", torch.tensor(np.maximum((np.asarray(state_high) - np.asarray(state_low)) / 2, 1e-6), dtype=torch.float32))
-        periodic = sorted(set(int(i) for i in periodic_dims))
-        self._periodic = periodic
+        periodic = set(int(i) for i in periodic_dims)
         goal_keep = sorted(set(int(i) for i in goal_dims)) or list(range(d))
-        self._goal_dims = goal_keep
-        self.full_goal = len(goal_keep) == d
-        in_dim = d + len(periodic) + len(goal_keep) + len(set(goal_keep) & set(periodic))
+        # (linear columns, periodic columns) of a state and of a goal, fixed at build time
+        self._state_cols = _split_columns(range(d), periodic)
+        self._goal_cols = _split_columns(goal_keep, periodic)
+        in_dim = sum(len(lin) + 2 * len(per) for lin, per in (self._state_cols, self._goal_cols))
         layers: list[nn.Module] = []
         if config.fourier_scale > 0:
             layers.append(FourierFeatures(in_dim, config.fourier_scale, gen))
@@ -62,20 +62,23 @@ class GoalConditionedMLP(nn.Module):
         layers.append(head)
         self.net = nn.Sequential(*layers)
 
-    def encode(self, x: torch.Tensor, dims: list[int] | None = None) -> torch.Tensor:
-        """Normalised x; periodic dims as (cos, sin); only ``dims`` (default all)."""
+    def encode(self, x: torch.Tensor, columns: tuple[list[int], list[int]] | None = None) -> torch.Tensor:
+        """Normalised x; of ``columns`` (default: a state's) the linear ones as they are
+        and the periodic ones as (cos, sin)."""
         z = (x - self.center) / self.half_range
-        keep = range(z.shape[-1]) if dims is None else dims
-        linear = [i for i in keep if i not in self._periodic]
-        periodic = [i for i in keep if i in self._periodic]
-        if not periodic and dims is None:
+        linear, periodic = self._state_cols if columns is None else columns
+        if not periodic and len(linear) == z.shape[-1]:
             return z
         angle = math.pi * z[..., periodic]
         return torch.cat([z[..., linear], torch.cos(angle), torch.sin(angle)], dim=-1)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        g = self.encode(goals, None if self.full_goal else self._goal_dims)
-        return self.net(torch.cat([self.encode(states), g], dim=-1))
+        return self.net(torch.cat([self.encode(states), self.encode(goals, self._goal_cols)], dim=-1))
+
+
+def _split_columns(columns, periodic: set[int]) -> tuple[list[int], list[int]]:
+    cols = list(columns)
+    return [i for i in cols if i not in periodic], [i for i in cols if i in periodic]
 
 
 def _orthogonal(layer: nn.Linear, gen: torch.Generator, gain: float) -> None:

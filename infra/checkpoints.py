@@ -12,7 +12,7 @@ import io
 import numpy as np
 import torch
 
-from envs import make_env
+from envs import env_spec
 from gear_core.config import NetworkConfig, PolicyConfig, ProximityConfig
 from gear_core.density import TabularDensity
 from gear_core.policy import GoalPolicy
@@ -49,7 +49,7 @@ def policy_from_bytes(data: bytes, config: PolicyConfig | None = None, weights: 
     ck = _from_bytes(data)
     if ck.get("kind") != "policy":
         raise ValueError(f"not a policy checkpoint (kind={ck.get('kind')!r})")
-    spec = make_env(ck["env"]).spec_
+    spec = env_spec(ck["env"])
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     cfg = PolicyConfig(network=net) if config is None else config
     policy = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, int(ck["seed"]), **spec.network_layout)
@@ -68,7 +68,7 @@ def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
     ck = _from_bytes(data)
     if ck.get("kind") != "proximity":
         raise ValueError(f"not a proximity checkpoint (kind={ck.get('kind')!r})")
-    spec = make_env(ck["env"]).spec_
+    spec = env_spec(ck["env"])
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]), **spec.network_layout)
     model.load_state_dict(ck["model"])

@@ -10,7 +10,7 @@ from functools import cached_property
 
 import torch
 
-from envs import make_env
+from envs import EnvSpec, env_spec, make_env
 from gear_core.config import RunConfig
 from infra.blob_store import open_store
 from infra.shards import RunStore
@@ -36,6 +36,11 @@ class RunContext:
 
     def make_env(self):
         return make_env(self.config.env)
+
+    @property
+    def spec(self) -> EnvSpec:
+        """The env's static facts (without building the env)."""
+        return env_spec(self.config.env)
 
     def seed_for(self, purpose: str, round_index: int) -> int:
         """A distinct, reproducible seed for each (purpose, round) of the run."""

@@ -38,7 +38,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     if store.store.exists(key):
         return {"skipped": True, "metrics": {}}
     configure_torch()
-    spec = ctx.make_env().spec_
+    spec = ctx.spec
     policy, ck = load_latest_policy(ctx, upto_round=round_index - 1, with_checkpoint=True, weights="trained")
     if policy is None:
         policy = GoalPolicy(spec.low, spec.high, spec.n_actions, c.policy, ctx.seed_for("policy-init", 0),
@@ -72,7 +72,7 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
     if len(y) == 0:
         return {"skipped": True, "metrics": {"labels_used": 0.0}}
     configure_torch()
-    spec = ctx.make_env().spec_
+    spec = ctx.spec
     model, ck = load_latest_proximity(ctx, upto_round=round_index - 1, with_checkpoint=True)
     if model is None:
         model = ProximityModel(spec.low, spec.high, c.proximity, ctx.seed_for("proximity-init", 0), **spec.network_layout)
@@ -93,7 +93,7 @@ def train_density(ctx: RunContext, round_index: int) -> dict:
     key = store.checkpoint_key("density", round_index)
     if store.store.exists(key):
         return {"skipped": True, "metrics": {}}
-    spec = ctx.make_env().spec_
+    spec = ctx.spec
     density, counted = load_latest_density(ctx, upto_round=round_index - 1, with_counted=True)
     if density is None:
         density, counted = TabularDensity(spec.low, spec.high, c.density.bins or spec.density_bins), []
