@@ -39,7 +39,7 @@ from infra.tracking import (
 from tasks.collect import collect, steps_through_round
 from tasks.context import RunContext
 from tasks.evaluate import evaluate
-from tasks.labels import harvest_labels, label_metrics, label_request, mturk_hit_ids
+from tasks.labels import harvest_labels, harvest_metrics, label_metrics, label_request, mturk_hit_ids
 from tasks.train import train_density, train_policy, train_proximity
 
 
@@ -129,11 +129,8 @@ def run_round(ctx: RunContext, r: int) -> dict[str, float]:
         out = fut.result()
         if name == "harvest":
             metrics["labels_new_harvested"] = float(out["new_labels"])
-            decided = out["accepted_assignments"] + out["rejected_assignments"]
-            if decided:
-                metrics["harvest_acceptance_rate"] = out["accepted_assignments"] / decided
-            if c.labeler == "mturk":
-                metrics["mturk_spent_usd"] = float(out["spent_usd"])
+            metrics.update(harvest_metrics(out["accepted_assignments"], out["rejected_assignments"],
+                                           out["spent_usd"], c.labeler))
         else:
             metrics.update(out["metrics"])
     env_steps = steps_through_round(ctx, r)

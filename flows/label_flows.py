@@ -18,7 +18,7 @@ from prefect import flow
 from flows.gear_flow import load_run_context
 from infra.tracking import log_bytes, log_metrics
 from tasks.collect import steps_through_round
-from tasks.labels import comparison_pairs, label_metrics, make_label_source, mturk_hit_ids
+from tasks.labels import comparison_pairs, harvest_metrics, label_metrics, make_label_source, mturk_hit_ids
 
 
 @flow(name="launch-label-batch")
@@ -45,14 +45,11 @@ def harvest_labels_flow(run_id: str, data_dir: str = "./gear-data", s3_endpoint_
     """Harvest once and log what the run's labels look like now."""
     ctx = load_run_context(data_dir, run_id, s3_endpoint_url)
     shards = ctx.store.shard_ids()
-    report = make_label_source(ctx, shards[-1] if shards else 0).harvest(ctx.store)
+    report = make_label_source(ctx, shards[-1] if shards else 0, for_request=False).harvest(ctx.store)
     metrics = label_metrics(ctx)
-    decided = report.accepted_assignments + report.rejected_assignments
     metrics["harvest_new_labels"] = float(report.new_labels)
-    if decided:
-        metrics["harvest_acceptance_rate"] = report.accepted_assignments / decided
-    if ctx.config.labeler == "mturk":
-        metrics["mturk_spent_usd"] = float(report.spent_usd)
+    metrics.update(harvest_metrics(report.accepted_assignments, report.rejected_assignments, report.spent_usd,
+                                   ctx.config.labeler))
     step = steps_through_round(ctx, shards[-1]) if shards else 0
     log_metrics(ctx.mlflow, ctx.mlflow_run_id, metrics, step=step)
     if ctx.config.labeler == "mturk":

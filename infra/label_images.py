@@ -63,44 +63,57 @@ def sidecar_key(png_key: str) -> str:
     return png_key[: -len(_KEY_RE_TAIL)] + ".json"
 
 
-def store_image(store: BlobStore, run_id: str, env, state, goal=None, kind: str = "state",
-                size: int = IMAGE_SIZE) -> str:
-    """Render ``state`` (with ``goal`` marked, if given) and store it; returns its key."""
+def _image_blobs(run_id: str, env, kind: str, state, goal, size: int) -> tuple[str, bytes, bytes]:
+    """(key, sidecar JSON, PNG) of one image, rendered in the calling thread (a MuJoCo
+    env renders by setting its shared state, with a renderer bound to one thread)."""
     state = np.asarray(state, dtype=np.float64)
     goal_arr = None if goal is None else np.asarray(goal, dtype=np.float64)
     key = image_key(run_id, kind, state, goal_arr, size)
+    sidecar = json.dumps({"kind": kind, "state": state.tolist(),
+                          "goal": None if goal_arr is None else goal_arr.tolist()}).encode()
+    return key, sidecar, encode_png(env.render_state(state, goal_arr, size=size))
+
+
+def _put_image(store: BlobStore, key: str, sidecar: bytes, png: bytes) -> None:
     # Content-addressed: writing again puts the same bytes, so no existence check (one
     # round trip fewer per image on S3). The sidecar goes first: a PNG never lacks one.
-    store.put_bytes(sidecar_key(key), json.dumps({
-        "kind": kind, "state": state.tolist(), "goal": None if goal_arr is None else goal_arr.tolist()}).encode())
-    store.put_bytes(key, encode_png(env.render_state(state, goal_arr, size=size)))
+    store.put_bytes(sidecar_key(key), sidecar)
+    store.put_bytes(key, png)
+
+
+def store_image(store: BlobStore, run_id: str, env, state, goal=None, kind: str = "state",
+                size: int = IMAGE_SIZE) -> str:
+    """Render ``state`` (with ``goal`` marked, if given) and store it; returns its key."""
+    key, sidecar, png = _image_blobs(run_id, env, kind, state, goal, size)
+    _put_image(store, key, sidecar, png)
     return key
-
-
-def store_pair_images(store: BlobStore, run_id: str, env, s_i, s_j, goal, size: int = IMAGE_SIZE) -> PairImages:
-    """The goal (the robot drawn at the goal) and both states (goal marked as a ring)."""
-    return PairImages(
-        goal=store_image(store, run_id, env, goal, None, kind="goal", size=size),
-        s_i=store_image(store, run_id, env, s_i, goal, size=size),
-        s_j=store_image(store, run_id, env, s_j, goal, size=size),
-    )
 
 
 def store_images(store: BlobStore, run_id: str, env, specs: list[tuple], size: int = IMAGE_SIZE,
                  max_workers: int = 8) -> list[str]:
     """Store many images at once: ``specs`` are (kind, state, goal) triples. Each distinct
-    image is written once (a HIT shows the same goal many times; writing one key twice
-    at the same moment also trips some S3 servers), in parallel threads since S3 round
-    trips dominate (boto3 clients are thread-safe). Returns the keys in order."""
+    image is rendered and written once (a HIT shows the same goal many times; writing one
+    key twice at the same moment also trips some S3 servers). Rendering happens here, in
+    order; only the writes go to parallel threads, since S3 round trips dominate (boto3
+    clients are thread-safe). Returns the keys in order."""
     keys = [image_key(run_id, kind, np.asarray(st, dtype=np.float64),
                       None if g is None else np.asarray(g, dtype=np.float64), size) for kind, st, g in specs]
     unique = {}
     for key, spec in zip(keys, specs):
         unique.setdefault(key, spec)
+    blobs = [_image_blobs(run_id, env, kind, st, g, size) for kind, st, g in unique.values()]
     with ThreadPoolExecutor(max_workers=max_workers) as pool:
-        list(pool.map(lambda spec: store_image(store, run_id, env, spec[1], spec[2], kind=spec[0], size=size),
-                      unique.values()))
+        list(pool.map(lambda blob: _put_image(store, *blob), blobs))
     return keys
+
+
+def store_pair_images(store: BlobStore, run_id: str, env, triples: list[tuple], size: int = IMAGE_SIZE) -> list[PairImages]:
+    """For each (goal, s_i, s_j): the goal (the robot drawn at the goal) and both states
+    (goal marked as a ring), stored with :func:`store_images`."""
+    specs = [spec for goal, s_i, s_j in triples
+             for spec in (("goal", goal, None), ("state", s_i, goal), ("state", s_j, goal))]
+    flat = store_images(store, run_id, env, specs, size)
+    return [PairImages(*flat[3 * n:3 * n + 3]) for n in range(len(triples))]
 
 
 def read_sidecar(store: BlobStore, png_key: str) -> dict:

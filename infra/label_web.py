@@ -37,7 +37,7 @@ import numpy as np
 import pandas as pd
 
 from infra.background_http import BackgroundHTTPServer
-from infra.label_images import PairImages, store_images
+from infra.label_images import store_pair_images
 from infra.label_sources import HarvestReport
 from infra.shards import RunStore, df_to_parquet_bytes, parquet_bytes_to_df
 
@@ -63,10 +63,8 @@ class WebLabelSource:
         if self.env is None:
             raise ValueError("WebLabelSource needs the env to render the pair images: build it as "
                              "WebLabelSource(env) (e.g. WebLabelSource(ctx.make_env()))")
-        specs = [spec for r in pairs.itertuples(index=False)
-                 for spec in (("goal", r.goal, None), ("state", r.s_i, r.goal), ("state", r.s_j, r.goal))]
-        flat = store_images(run.store, run.run_id, self.env, specs, self.image_size)
-        keys = [PairImages(*flat[3 * n:3 * n + 3]) for n in range(len(pairs))]
+        keys = store_pair_images(run.store, run.run_id, self.env,
+                                 [(r.goal, r.s_i, r.s_j) for r in pairs.itertuples(index=False)], self.image_size)
         queued = pd.DataFrame({
             "pair_id": pairs["pair_id"].astype(str).to_numpy(), "request_id": request_id,
             "s_i": pairs["s_i"].map(lambda v: [float(x) for x in v]).to_list(),

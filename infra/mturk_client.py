@@ -43,7 +43,7 @@ from decimal import Decimal, InvalidOperation
 import numpy as np
 import pandas as pd
 
-from infra.label_images import store_images
+from infra.label_images import store_pair_images
 from infra.label_sources import HarvestReport
 from infra.mturk_protocol import (SUBMIT_URLS, ParsedAnswers, QuestionView, Review, ReviewRules,
                                   build_question_html, clean_text, parse_answers, review_assignment,
@@ -240,12 +240,15 @@ class MTurkRequester:
     def _key(run: RunStore, *parts: str) -> str:
         return "/".join((run.base, "mturk") + parts)
 
-    def _read_json_dir(self, run: RunStore, sub: str) -> list[dict]:
-        return [json.loads(run.store.get_bytes(k)) for k in run.store.list(self._key(run, sub) + "/")
+    @staticmethod
+    def _read_json_dir(run: RunStore, sub: str) -> list[dict]:
+        return [json.loads(run.store.get_bytes(k)) for k in run.store.list(MTurkRequester._key(run, sub) + "/")
                 if k.endswith(".json")]
 
-    def created_hits(self, run: RunStore) -> list[dict]:
-        return self._read_json_dir(run, "hits")
+    @staticmethod
+    def created_hits(run: RunStore) -> list[dict]:
+        """The HIT records of a run (readable without a client)."""
+        return MTurkRequester._read_json_dir(run, "hits")
 
     def read_reviews(self, run: RunStore) -> pd.DataFrame:
         rows = [r for chunk in self._read_json_dir(run, "reviews") for r in chunk["reviews"]]
@@ -321,10 +324,11 @@ class MTurkRequester:
     def _create_hit(self, run: RunStore, hit: dict) -> dict:
         cfg = self.config
         url = lambda key: self.image_store.presigned_url(key, expires_s=cfg.url_expiry_s)  # noqa: E731
-        specs = [spec for q in hit["questions"] for spec in (
-            ("goal", q["goal"], None), ("state", q["left_state"], q["goal"]), ("state", q["right_state"], q["goal"]))]
-        keys = store_images(self.image_store, run.run_id, self.env, specs, cfg.image_size)
-        views = [QuestionView(q["qid"], *map(url, keys[3 * n:3 * n + 3])) for n, q in enumerate(hit["questions"])]
+        images = store_pair_images(self.image_store, run.run_id, self.env,
+                                   [(q["goal"], q["left_state"], q["right_state"]) for q in hit["questions"]],
+                                   cfg.image_size)
+        views = [QuestionView(q["qid"], url(im.goal), url(im.s_i), url(im.s_j))
+                 for q, im in zip(hit["questions"], images)]
         question = wrap_html_question(build_question_html(views, cfg.title, submit_url=SUBMIT_URLS[cfg.marketplace]))
         params = dict(MaxAssignments=cfg.assignments_per_hit, AutoApprovalDelayInSeconds=cfg.auto_approval_delay_s,
                       LifetimeInSeconds=cfg.lifetime_s, AssignmentDurationInSeconds=cfg.assignment_duration_s,

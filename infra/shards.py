@@ -62,7 +62,8 @@ class RunStore:
         self.store = store
         self.run_id = _check_name("run id", run_id)
         self.base = f"runs/{run_id}"
-        self._label_ids: dict[str, set[str]] = {}  # label shard key -> its ids (shards are immutable)
+        self._seen_label_keys: set[str] = set()  # label shards already read (shards are immutable)
+        self._known_label_ids: set[str] = set()  # the ids in them
 
     # ---- run state ----------------------------------------------------------------
     def read_state(self) -> dict | None:
@@ -129,17 +130,20 @@ class RunStore:
         if self.store.exists(key):
             raise FileExistsError(f"label shard {name!r} exists already in run {self.run_id}")
         self.store.put_bytes(key, df_to_parquet_bytes(fresh[list(LABEL_COLUMNS)]))
-        self._label_ids[key] = set(fresh["label_id"])
+        self._seen_label_keys.add(key)
+        self._known_label_ids.update(fresh["label_id"])
         return key
 
     def known_label_ids(self) -> set[str]:
         """Every stored label id; reads only the label shards this object has not seen
-        (a labelling page writes a shard per answer, so re-reading all would be quadratic)."""
+        (a labelling page writes a shard per answer, so re-reading all would be quadratic).
+        The set is this object's own, kept up to date in place: read it, do not change it."""
         for key in self.label_keys():
-            if key not in self._label_ids:
+            if key not in self._seen_label_keys:
                 ids = pq.read_table(io.BytesIO(self.store.get_bytes(key)), columns=["label_id"]).column(0)
-                self._label_ids[key] = set(ids.to_pylist())
-        return set().union(*self._label_ids.values()) if self._label_ids else set()
+                self._known_label_ids.update(ids.to_pylist())
+                self._seen_label_keys.add(key)
+        return self._known_label_ids
 
     def label_keys(self) -> list[str]:
         return [k for k in self.store.list(f"{self.base}/labels/") if k.endswith(".parquet")]

@@ -15,21 +15,23 @@ from tasks.context import RunContext
 RECENT_SHARDS = 5
 
 
-def make_label_source(ctx: RunContext, round_index: int) -> LabelSource:
-    """The configured source: oracle (here), web page or MTurk HITs (infra)."""
+def make_label_source(ctx: RunContext, round_index: int, for_request: bool = True) -> LabelSource:
+    """The configured source: oracle (here), web page or MTurk HITs (infra). A web or
+    MTurk source built only to harvest gets no env (it renders nothing)."""
     c = ctx.config
     if c.labeler == "oracle":
         env = ctx.make_env()
         rng = np.random.default_rng(ctx.seed_for("oracle", round_index))
         return OracleLabelSource(env.oracle_distance, OracleConfig(noise=c.oracle_noise), rng)
+    env = ctx.make_env() if for_request else None
     if c.labeler == "web":
         from infra.label_web import WebLabelSource
 
-        return WebLabelSource(ctx.make_env())
+        return WebLabelSource(env)
     if c.labeler == "mturk":
         from infra.mturk_client import mturk_source_from_environment
 
-        return mturk_source_from_environment(ctx.store, ctx.make_env(), ctx.config)
+        return mturk_source_from_environment(ctx.store, env, ctx.config)
     raise ValueError(f"unknown labeler {c.labeler!r}; accepted: oracle, web, mturk")
 
 
@@ -87,7 +89,7 @@ def harvest_labels(ctx: RunContext, round_index: int) -> dict:
     """Brings in answers that arrived since the last harvest (none to wait for)."""
     if not ctx.config.uses_labels:
         return {"new_labels": 0}
-    report: HarvestReport = make_label_source(ctx, round_index).harvest(ctx.store)
+    report: HarvestReport = make_label_source(ctx, round_index, for_request=False).harvest(ctx.store)
     return {
         "new_labels": report.new_labels,
         "annotators": sorted(report.annotators),
@@ -106,10 +108,19 @@ def label_metrics(ctx: RunContext) -> dict[str, float]:
     return out
 
 
+def harvest_metrics(accepted: int, rejected: int, spent_usd: float, labeler: str) -> dict[str, float]:
+    """What a harvest says about the crowd: acceptance rate (when any assignment was
+    decided) and, for MTurk, the money spent so far."""
+    out: dict[str, float] = {}
+    if accepted + rejected:
+        out["harvest_acceptance_rate"] = accepted / (accepted + rejected)
+    if labeler == "mturk":
+        out["mturk_spent_usd"] = float(spent_usd)
+    return out
+
+
 def mturk_hit_ids(ctx: RunContext) -> list[str]:
     """HIT ids the run has created (read from the MTurk records in its store)."""
-    import json
+    from infra.mturk_client import MTurkRequester
 
-    keys = ctx.store.store.list(f"{ctx.store.base}/mturk/hits/")
-    ids = [json.loads(ctx.store.store.get_bytes(k)).get("hit_id") for k in keys]
-    return sorted(i for i in ids if i)
+    return sorted(h["hit_id"] for h in MTurkRequester.created_hits(ctx.store) if h.get("hit_id"))
