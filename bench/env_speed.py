@@ -1,7 +1,8 @@
 """Environment step rates, single process, printed as a markdown table.
 
-For each env: steps per second with random actions (policy excluded), with a GEAR-sized
-policy MLP forward per step (400-600-600-300 on (state, goal), one torch thread), and the
+For each env: steps per second with random actions (policy excluded), with the project's
+policy acting every step (``GoalPolicy``: Fourier features and the 400-600-600-300 MLP of
+the default config, the env's input layout, a sampled action; one torch thread), and the
 raw ``mujoco.mj_step`` rate of the env's physics model (n/a for Four Rooms). Each number
 is the median of ``--repeats`` runs.
 
@@ -23,18 +24,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from envs import GoalEnv, make_env  # noqa: E402
+from gear_core.config import PolicyConfig  # noqa: E402
+from gear_core.policy import GoalPolicy  # noqa: E402
 
 ENVS = ("four_rooms", "locobot", "pusher", "kitchen")
-
-
-def policy_mlp(state_dim: int, n_actions: int) -> torch.nn.Module:
-    """The GEAR policy's size: input (state, goal), hidden 400-600-600-300."""
-    sizes = [2 * state_dim, 400, 600, 600, 300]
-    layers: list[torch.nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
-    layers.append(torch.nn.Linear(sizes[-1], n_actions))
-    return torch.nn.Sequential(*layers).eval()
 
 
 def rate_random(env: GoalEnv, steps: int, rng: np.random.Generator) -> float:
@@ -46,15 +39,12 @@ def rate_random(env: GoalEnv, steps: int, rng: np.random.Generator) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def rate_with_policy(env: GoalEnv, steps: int, net: torch.nn.Module) -> float:
+def rate_with_policy(env: GoalEnv, steps: int, policy: GoalPolicy, rng: np.random.Generator) -> float:
     obs, _ = env.reset(seed=0)
     t0 = time.perf_counter()
-    with torch.no_grad():
-        for _ in range(steps):
-            x = torch.from_numpy(np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32))
-            logits = net(x[None])
-            a = int(torch.distributions.Categorical(logits=logits).sample())
-            obs, *_ = env.step(a)
+    for _ in range(steps):
+        a = int(policy.act(obs["observation"], obs["desired_goal"], rng, temperature=1.0)[0])
+        obs, *_ = env.step(a)
     return steps / (time.perf_counter() - t0)
 
 
@@ -85,15 +75,16 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for name in args.envs:
         env = make_env(name)
-        net = policy_mlp(env.spec_.state_dim, env.spec_.n_actions)
+        spec = env.spec_
+        policy = GoalPolicy(spec.low, spec.high, spec.n_actions, PolicyConfig(), 0, **spec.network_layout).eval()
         rate_random(env, 200, rng)  # warm-up (lazy caches, first contacts)
         random_rates = [rate_random(env, args.steps, rng) for _ in range(args.repeats)]
-        policy_rates = [rate_with_policy(env, args.steps, net) for _ in range(args.repeats)]
+        policy_rates = [rate_with_policy(env, args.steps, policy, rng) for _ in range(args.repeats)]
         mj = [rate_mj_step(env, 10 * args.steps) for _ in range(args.repeats)]
         rows.append((name, float(np.median(random_rates)), float(np.median(policy_rates)),
                      None if mj[0] is None else float(np.median(mj))))
     print(f"steps={args.steps} repeats={args.repeats} torch threads=1 (median of runs)\n")
-    print("| env | env steps/s (random actions) | env steps/s (with 400-600-600-300 MLP policy) | raw mj_step/s |")
+    print("| env | env steps/s (random actions) | env steps/s (with the GEAR policy acting) | raw mj_step/s |")
     print("|---|---:|---:|---:|")
     for name, r, p, m in rows:
         mj = "n/a" if m is None else f"{m:,.0f}"

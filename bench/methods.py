@@ -8,7 +8,8 @@ Every run is a real `gear run` (Prefect flow, Parquet shards, MLflow), in its ow
 process and data dir, ``--jobs`` at a time (one torch thread each). Prints a markdown
 table of the final success rate from rho_0 (sampled policy, the reported metric; and
 greedy), the mean over all checkpoints after the first third of the run (stability),
-labels used and wall time; writes the rows to bench/results/four_rooms_methods.json.
+labels used and wall time; writes the rows to <out>/results.json (default out:
+bench/results/<env>_methods).
 """
 
 from __future__ import annotations
@@ -37,9 +38,9 @@ def one_run(env_name: str, method: str, seed: int, steps: int, out: Path, overri
     wall = time.time() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{method} seed {seed} failed:\n{proc.stderr[-3000:]}")
-    from mlflow.tracking import MlflowClient
+    from infra.tracking import client_for, default_tracking_uri
 
-    client = MlflowClient(f"sqlite:///{data_dir.resolve()}/mlflow.db")
+    client = client_for(default_tracking_uri(str(data_dir)))
     run = client.search_runs([client.get_experiment_by_name(f"gear-{env_name}").experiment_id])[0]
     hist = sorted(client.get_metric_history(run.info.run_id, "eval_success_rate"), key=lambda m: m.step)
     greedy = sorted(client.get_metric_history(run.info.run_id, "eval_greedy_success_rate"), key=lambda m: m.step)
@@ -76,11 +77,10 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|")
     for method in args.methods:
         r = [x for x in rows if x["method"] == method]
+        mean = lambda key: statistics.mean(x[key] for x in r)  # noqa: E731
         per_seed = ", ".join(f"{x['final_success']:.1f}" for x in r)
-        print(f"| {method} | {statistics.mean(x['final_success'] for x in r):.2f} | {per_seed} | "
-              f"{statistics.mean(x['best_success'] for x in r):.2f} | "
-              f"{statistics.mean(x['final_greedy'] for x in r):.2f} | {statistics.mean(x['late_mean_success'] for x in r):.2f} | "
-              f"{statistics.mean(x['labels'] for x in r):.0f} | {statistics.mean(x['wall_s'] for x in r):.0f} |")
+        print(f"| {method} | {mean('final_success'):.2f} | {per_seed} | {mean('best_success'):.2f} | "
+              f"{mean('final_greedy'):.2f} | {mean('late_mean_success'):.2f} | {mean('labels'):.0f} | {mean('wall_s'):.0f} |")
     return 0
 
 

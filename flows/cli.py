@@ -132,14 +132,7 @@ def cmd_envs(args) -> int:
 
 
 def cmd_label_serve(args) -> int:
-    from infra.blob_store import open_store
     from infra.label_web import serve_forever
-    from infra.shards import RunStore
-
-    store = open_store(args.data_dir)
-    if RunStore(store, args.run_id).read_state() is None:
-        raise ValueError(f"no run {args.run_id!r} under {store.url}; runs there: "
-                         f"{', '.join(sorted({k.split('/')[1] for k in store.list('runs/')})) or 'none'}")
 
     return serve_forever(data_dir=args.data_dir, run_id=args.run_id, host=args.host, port=args.port, token=args.token)
 

@@ -301,8 +301,13 @@ def serve_forever(data_dir: str, run_id: str, host: str = "127.0.0.1", port: int
 
     from infra.blob_store import open_store
 
+    store = open_store(data_dir, endpoint_url=endpoint_url)
+    run = RunStore(store, run_id)
+    if run.read_state() is None:
+        raise ValueError(f"no run {run_id!r} under {store.url}; runs there: "
+                         f"{', '.join(sorted({k.split('/')[1] for k in store.list('runs/')})) or 'none'}")
     token = token or secrets.token_urlsafe(16)
-    app = serve(RunStore(open_store(data_dir, endpoint_url=endpoint_url), run_id), token, host, port)
+    app = serve(run, token, host, port)
     print(f"labelling page for run {run_id}: {app.page_url}  ({app.queue.waiting()} pairs waiting; Ctrl-C stops)",
           flush=True)
     try:
