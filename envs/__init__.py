@@ -33,6 +33,16 @@ def env_spec(name: str) -> EnvSpec:
     return spec if isinstance(spec, EnvSpec) else make_env(name).spec_
 
 
+def has_teleop(name: str) -> bool:
+    """Whether env ``name`` has a teleoperation script (demonstrations for a warm start)."""
+    _load_builtin()
+    return bool(getattr(_REGISTRY.get(name), "has_teleop", False))
+
+
+def teleop_envs() -> list[str]:
+    return [n for n in available_envs() if has_teleop(n)]
+
+
 def _load_builtin() -> None:
     if _REGISTRY:
         return
@@ -45,4 +55,4 @@ def _load_builtin() -> None:
         pass
 
 
-__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "make_env", "register"]
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "make_env", "teleop_envs", "register"]

@@ -18,6 +18,7 @@ success test, and top-down renders of a state and a goal for labelling pages and
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -205,3 +206,13 @@ class GoalEnv(gym.Env):
 
     def render(self):
         return self.render_state(self._get_state(), self._goal)
+
+    # ---- teleoperation (optional) -----------------------------------------------------
+    has_teleop: bool = False
+
+    def teleop_actions(self, direction: int) -> Iterator[int]:
+        """The actions a person teleoperating the robot would take from the current
+        state towards the forward goal (``direction`` 0) or back to the initial state
+        (1), one at a time: the caller steps the env between them. Used to warm-start
+        a run with demonstrations; envs that have such a script set ``has_teleop``."""
+        raise NotImplementedError(f"env {self.spec_.name!r} has no teleoperation script")

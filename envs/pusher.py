@@ -192,6 +192,14 @@ class PusherEnv(GoalEnv):
             "finger_to_puck": float(np.linalg.norm(s[2:4] - s[0:2])),
         }
 
+    # ---- teleoperation ------------------------------------------------------------------
+    has_teleop = True
+
+    def teleop_actions(self, direction: int):
+        from envs.pusher_teleop import teleop_actions
+
+        return teleop_actions(self, direction, max_steps=self.spec_.eval_horizon)
+
     # ---- rendering ----------------------------------------------------------------------
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
         """Top-down view; the goal's puck and hand as translucent green discs."""

@@ -46,7 +46,7 @@ from tasks.train import train_density, train_policy, train_proximity
 def build_config(env: str, method: str, labeler: str, steps: int, seed: int, overrides: dict | None) -> RunConfig:
     """A RunConfig from flow parameters; ``overrides`` sets any other top-level field
     or a nested one with a dotted key (``{"policy.updates_per_round": 100}``)."""
-    from envs import available_envs, env_spec
+    from envs import available_envs, env_spec, has_teleop, teleop_envs
 
     if env not in available_envs():
         raise ValueError(f"unknown env {env!r}; accepted: {', '.join(available_envs())}")
@@ -63,6 +63,9 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
         else:
             raise ValueError(f"unknown config field {key!r}")
     state_dim = env_spec(env).state_dim
+    if config.demos and not has_teleop(env):
+        raise ValueError(f"demos={config.demos}: env {env!r} has no teleoperation script; "
+                         f"envs that take demos: {', '.join(teleop_envs()) or 'none'}")
     if config.density.bins and len(config.density.bins) != state_dim:
         raise ValueError(f"density.bins {config.density.bins} must give one count per state dimension "
                          f"of {env} ({state_dim}), or be empty for the env's own")

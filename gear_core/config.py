@@ -145,7 +145,11 @@ class RunConfig:
     env / method / labeler: what to train, how (gear, huge, gcsl), with which labels.
     steps: env-step budget of the run. seed: seeds every generator of the run.
     round_steps: env steps collected per round (one collect task).
-    warmup_steps: random-action steps that seed the buffer before the first round.
+    warmup_steps: steps that seed the buffer before the first round: the ``demos``
+        first, random actions for the rest.
+    demos: teleoperated trajectories at the start of the warm start, alternating
+        forward and backward (GEAR's "a few teleoperated trajectories"); only envs with
+        a teleoperation script take them, and each counts in the step budget.
     labels_per_round: comparisons requested per round (0 for gcsl).
     max_labels: stop requesting once this many have been requested (0 = no cap).
     oracle_noise: probability the oracle labeller flips an answer.
@@ -162,6 +166,7 @@ class RunConfig:
     seed: int = 0
     round_steps: int = 1000
     warmup_steps: int = 1000
+    demos: int = 0
     labels_per_round: int = 100
     max_labels: int = 0
     oracle_noise: float = 0.0
@@ -182,6 +187,8 @@ class RunConfig:
             raise ValueError(f"steps (the env-step budget) must be a positive integer, got {self.steps!r}")
         if self.round_steps <= 0 or self.warmup_steps < 0:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
+        if not isinstance(self.demos, int) or self.demos < 0:
+            raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
         if self.labels_per_round < 0 or self.max_labels < 0:
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
         if not 0.0 <= self.oracle_noise <= 0.5:

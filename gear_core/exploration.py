@@ -136,6 +136,40 @@ def choose_subgoal(method: str, state: np.ndarray, goal: np.ndarray, candidates:
     return cand[idx]
 
 
+def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
+                ) -> tuple[dict[str, np.ndarray], ExplorerCarry, ExplorationStats]:
+    """``n_trajectories`` teleoperated trajectories from wherever the env is, each
+    towards the goal ``carry`` commands (the goal flips after each), at most
+    ``max_steps`` steps in all. Stored like exploration (steps that did not move the
+    robot are dropped), marked non-random."""
+    spec = env.spec_
+    rec = _Recorder(spec.state_dim)
+    stats = ExplorationStats()
+    carry = ExplorerCarry(carry.direction, carry.episode)
+    steps = 0
+    for _ in range(n_trajectories):
+        goal = env.forward_goal if carry.direction == 0 else env.backward_goal
+        env.set_goal(goal)
+        for t, action in enumerate(env.teleop_actions(carry.direction)):
+            if steps >= max_steps:
+                break
+            s = env.state
+            _, _, _, _, info = env.step(action)
+            rec.add(state=s, action=int(action), next_state=env.state, goal=goal, subgoal=goal,
+                    direction=carry.direction, random=False, episode=carry.episode, step=t,
+                    oracle_distance=info["oracle_distance"], success=info["is_success"])
+            steps += 1
+        stats.goals_reached += int(env.is_success(env.state, goal))
+        carry.direction ^= 1
+        carry.episode += 1
+        stats.episodes += 1
+    out = rec.arrays()
+    keep = np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9
+    stats.steps_taken = len(keep)
+    stats.steps_stored = int(keep.sum())
+    return {k: v[keep] for k, v in out.items()}, carry, stats
+
+
 def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _Proximity | None,
             density: _Density | None, density_threshold: float, candidates: np.ndarray | None,
             config: ExplorationConfig, rng: np.random.Generator, carry: ExplorerCarry,

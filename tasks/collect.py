@@ -6,7 +6,7 @@ import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from gear_core.exploration import ExplorerCarry, explore
+from gear_core.exploration import ExplorerCarry, demonstrate, explore
 from tasks.buffer import frame_states, load_buffer, shard_frame
 from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
@@ -25,7 +25,8 @@ def round_steps(ctx: RunContext, round_index: int) -> int:
 @task(name="collect", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1)
 def collect(ctx: RunContext, round_index: int) -> dict:
     """Explores ``round_steps`` env steps with the latest checkpoints and writes shard
-    ``round_index``. Idempotent: a shard already written is not collected again."""
+    ``round_index`` (round 0: the teleoperated demos, then random steps). Idempotent:
+    a shard already written is not collected again."""
     store = ctx.store
     if round_index in store.shard_ids():
         df = store.read_shard(round_index)
@@ -53,7 +54,13 @@ def collect(ctx: RunContext, round_index: int) -> dict:
         proximity = load_latest_proximity(ctx, upto_round=round_index - 1) if c.uses_labels else None
         density = load_latest_density(ctx, upto_round=round_index - 1) if c.uses_density else None
         candidates = load_buffer(store, spec.state_dim, upto_shard=round_index - 1).next_states
+    demo = None
+    if round_index == 0 and c.demos:
+        demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)
+        n -= demo_stats.steps_taken
     out, carry, stats = explore(env, n, c.method, policy, proximity, density, c.density.threshold, candidates,
                                 c.exploration, rng, carry)
+    if demo is not None:
+        out = {k: np.concatenate([demo[k], out[k]]) for k in out}
     store.write_shard(round_index, shard_frame(store.run_id, round_index, out, spec.state_dim))
     return {"shard_id": round_index, "rows": len(out["action"]), "skipped": False, "metrics": stats.as_metrics()}

@@ -312,6 +312,34 @@ def test_pusher_oracle_and_success_in_closed_form(envs):
     assert env._info()["is_success"] is True
 
 
+def test_pusher_teleop_takes_the_puck_around_both_walls_and_back(envs):
+    """The teleoperation script (warm-start demos) moves the puck only through the
+    env's actions: from each of 10 rho_0 samples to the task goal, and reset-free
+    back and forth three times from the last of them."""
+    env = envs["pusher"]
+    rng = np.random.default_rng(3)
+    lengths = []
+    for _ in range(10):
+        env.reset(options={"state": env.sample_rho0(rng), "goal": env.forward_goal})
+        lengths.append(sum(1 for a in env.teleop_actions(0) if env.step(a) is not None))
+        assert env.is_success(env.state, env.forward_goal)
+        assert env.state[2] > 0.125  # right of wall 2: it went round, not through
+    assert max(lengths) <= env.spec_.eval_horizon and min(lengths) > 60  # the route is long
+    for k in range(6):
+        goal = env.backward_goal if k % 2 == 0 else env.forward_goal
+        for a in env.teleop_actions(1 - k % 2):
+            env.step(a)
+        assert env.is_success(env.state, goal), (k, env.state)
+
+
+def test_envs_without_a_teleop_script_say_so(envs):
+    from envs import has_teleop, teleop_envs
+
+    assert teleop_envs() == ["pusher"] and not has_teleop("locobot") and not has_teleop("mars")
+    with pytest.raises(NotImplementedError, match="env 'locobot' has no teleoperation script"):
+        next(iter(envs["locobot"].teleop_actions(0)))
+
+
 # ---- Kitchen ---------------------------------------------------------------------------------
 def _hook_and_pull(env: KitchenEnv, n_pull: int) -> list[np.ndarray]:
     env.reset(options={"state": env.backward_goal})

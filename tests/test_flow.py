@@ -130,6 +130,11 @@ def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, c
     assert "density.bins (12, 8) must give one count per state dimension of locobot (3)" in capsys.readouterr().err
     assert cli_main(["run", "--set", "exploration.episode_length=-3", "--data-dir", str(tmp_path)]) == 2
     assert "ExplorationConfig.episode_length must be >= 0 (0: the env's), got -3" in capsys.readouterr().err
+    assert cli_main(["run", "--set", "demos=4", "--data-dir", str(tmp_path)]) == 2
+    assert ("demos=4: env 'four_rooms' has no teleoperation script; envs that take demos: pusher"
+            in capsys.readouterr().err)
+    assert cli_main(["run", "--env", "pusher", "--set", "demos=-1", "--data-dir", str(tmp_path)]) == 2
+    assert "demos (teleoperated warm-start trajectories) must be an integer >= 0, got -1" in capsys.readouterr().err
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     assert cli_main(["run", "--data-dir", str(blocker / "data")]) == 2
@@ -179,7 +184,7 @@ def test_web_labels_arrive_asynchronously_and_never_block_the_run(prefect_harnes
 @pytest.mark.parametrize("env_name", ["locobot", "pusher", "kitchen"])
 def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_path, env_name):
     over = _overrides() | {"round_steps": 150, "warmup_steps": 150, "labels_per_round": 20, "eval_episodes": 2,
-                           "eval_every_rounds": 1}
+                           "eval_every_rounds": 1} | ({"demos": 1} if env_name == "pusher" else {})
     summary = gear_run_flow(env=env_name, steps=300, seed=0, data_dir=str(tmp_path), run_id=f"{env_name}-tiny",
                             overrides=over)
     client = client_for(summary["tracking_uri"])
@@ -194,6 +199,11 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
 
     d = make_env(env_name).spec_.state_dim
     assert {f"obs_{k}" for k in range(d)} <= set(shard.columns) and f"obs_{d}" not in shard.columns
+    if env_name == "pusher":  # the warm start begins with the teleoperated demo, then random steps
+        warm = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000000.parquet"))
+        demo = warm[warm["episode"] == 0]
+        assert demo["is_success"].iloc[-1] and not demo["random_exploration"].any()
+        assert warm[warm["episode"] > 0]["random_exploration"].all() and len(demo) > 60
 
 
 def test_label_serve_refuses_an_unknown_run(tiny_run, capsys):

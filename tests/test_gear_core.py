@@ -8,7 +8,7 @@ import torch
 
 from gear_core.config import DensityConfig, ExplorationConfig, NetworkConfig, PolicyConfig, ProximityConfig, RunConfig
 from gear_core.density import TabularDensity
-from gear_core.exploration import ExplorerCarry, choose_subgoal, explore, ExplorationStats
+from gear_core.exploration import ExplorerCarry, choose_subgoal, demonstrate, explore, ExplorationStats
 from gear_core.policy import GoalPolicy, ema_update, relabel_loss, train_policy
 from gear_core.proximity import ProximityModel, bradley_terry_loss, bradley_terry_prob, train_proximity
 from gear_core.relabel import hindsight_indices, relabel_batch, remove_stationary, stream_ends
@@ -301,3 +301,17 @@ def test_steps_that_led_to_a_stop_are_cut():
     assert len(kept["action"]) == 60 - 9 * 6
     assert kept["step"].tolist() == [0, 10, 20, 30, 40, 50]
     assert st_cut.steps_stored == len(kept["action"]) and st_cut.steps_taken == st_full.steps_taken == 60
+
+
+def test_demonstrate_stores_teleoperated_trajectories_that_alternate_goals():
+    env = make_env("pusher")
+    env.reset(seed=0)
+    out, carry, stats = demonstrate(env, 2, ExplorerCarry(direction=0, episode=7), max_steps=1000)
+    assert stats.goals_reached == 2 and (carry.direction, carry.episode) == (0, 9)
+    assert sorted(set(out["episode"])) == [7, 8] and not out["random"].any()
+    first = out["episode"] == 7
+    assert (out["direction"][first] == 0).all() and (out["direction"][~first] == 1).all()
+    assert out["success"][first][-1] and out["success"][~first][-1]
+    assert np.allclose(out["state"][1:], out["next_state"][:-1])  # one unbroken stream, nothing dropped
+    _, _, capped = demonstrate(env, 2, carry, max_steps=30)
+    assert capped.steps_taken == 30 and capped.goals_reached == 0
