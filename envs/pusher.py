@@ -24,6 +24,11 @@ puck is within 0.05 of the goal's puck (the hand's goal position is not part of 
 rho_0: hand (-0.15, 0.45), puck (-0.15, 0.55), each plus uniform noise of +-0.01 per
 axis (clipped into range).
 
+Goals are the puck's place (``goal_dims`` (2, 3)): the success test reads only the puck,
+and the forward goal's hand (0.16, 0.68) lies 0.02 from its puck, closer than finger and
+puck can be (0.035), so no state ever has it; a policy conditioned on it would be asked
+for a hand position it has never seen.
+
 Density cells: 5 per dimension (the GEAR code's autoregressive density also discretises
 each pusher dimension into 5 bins). With 12 x 6 x 12 x 6 cells about 1% of the
 candidates were "reachable" after 20k steps and GEAR explored at random; with 5 per
@@ -73,6 +78,7 @@ PUSHER_SPEC = EnvSpec(
     success_threshold=SUCCESS_RADIUS,
     stop_threshold=0.05,
     density_bins=(5, 5, 5, 5),
+    goal_dims=(2, 3),
     forward_goal=(0.16, 0.68, 0.18, 0.68),
     backward_goal=(-0.15, 0.52, -0.15, 0.5),
     action_names=ACTION_NAMES,

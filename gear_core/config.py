@@ -44,7 +44,9 @@ class PolicyConfig:
     GCSL's swings from one checkpoint to the next. relabel_discount: a relabelled
     sample whose goal lies k steps ahead weighs relabel_discount**k (1 = plain GCSL):
     among the ways the data got from s to g, the quicker ones count more (the
-    discounted relabelling weight of weighted GCSL, Yang et al. 2022)."""
+    discounted relabelling weight of weighted GCSL, Yang et al. 2022). demo_fraction:
+    the share of each batch that starts at a teleoperated (warm-start demo) step, so
+    the demos keep their weight as exploration fills the buffer (0: rows uniform)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -54,8 +56,11 @@ class PolicyConfig:
     relabel_window: int = 150
     ema_decay: float = 0.995
     relabel_discount: float = 0.97
+    demo_fraction: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.demo_fraction < 1.0:
+            raise ValueError(f"PolicyConfig.demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 < self.relabel_discount <= 1.0:
             raise ValueError(f"PolicyConfig.relabel_discount must be in (0, 1], got {self.relabel_discount}")
         if not 0.0 <= self.ema_decay < 1.0:

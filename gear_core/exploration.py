@@ -82,7 +82,7 @@ class ExplorationStats:
 class _Recorder:
     state_dim: int
     rows: dict[str, list] = field(default_factory=lambda: {k: [] for k in (
-        "state", "action", "next_state", "goal", "subgoal", "direction", "random", "episode", "step",
+        "state", "action", "next_state", "goal", "subgoal", "direction", "random", "teleop", "episode", "step",
         "oracle_distance", "success")})
 
     stalled: list[bool] = field(default_factory=list)
@@ -103,7 +103,7 @@ class _Recorder:
         for k, v in self.rows.items():
             if k in ("state", "next_state", "goal", "subgoal"):
                 out[k] = np.asarray(v, dtype=np.float64).reshape(-1, d)
-            elif k in ("random", "success"):
+            elif k in ("random", "teleop", "success"):
                 out[k] = np.asarray(v, dtype=bool)
             elif k == "oracle_distance":
                 out[k] = np.asarray(v, dtype=np.float64)
@@ -141,7 +141,7 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
     """``n_trajectories`` teleoperated trajectories from wherever the env is, each
     towards the goal ``carry`` commands (the goal flips after each), at most
     ``max_steps`` steps in all. Stored like exploration (steps that did not move the
-    robot are dropped), marked non-random."""
+    robot are dropped), marked ``teleop``."""
     spec = env.spec_
     rec = _Recorder(spec.state_dim)
     stats = ExplorationStats()
@@ -156,7 +156,7 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
             s = env.state
             _, _, _, _, info = env.step(action)
             rec.add(state=s, action=int(action), next_state=env.state, goal=goal, subgoal=goal,
-                    direction=carry.direction, random=False, episode=carry.episode, step=t,
+                    direction=carry.direction, random=False, teleop=True, episode=carry.episode, step=t,
                     oracle_distance=info["oracle_distance"], success=info["is_success"])
             steps += 1
         stats.goals_reached += int(env.is_success(env.state, goal))
@@ -211,7 +211,7 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
             _, _, _, _, info = env.step(action)
             s2 = env.state
             rec.add(state=s, action=action, next_state=s2, goal=goal, subgoal=subgoal,
-                    direction=carry.direction, random=is_random, episode=carry.episode, step=t,
+                    direction=carry.direction, random=is_random, teleop=False, episode=carry.episode, step=t,
                     oracle_distance=info["oracle_distance"], success=info["is_success"])
             t += 1
             steps += 1

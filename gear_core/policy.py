@@ -8,7 +8,7 @@ from torch import nn
 
 from gear_core.config import PolicyConfig
 from gear_core.networks import GoalConditionedMLP, as_tensor
-from gear_core.relabel import hindsight_indices, relabel_batch, stream_ends
+from gear_core.relabel import mixed_hindsight_indices, relabel_batch, stream_ends
 
 
 class GoalPolicy(nn.Module):
@@ -57,18 +57,22 @@ def ema_update(target: nn.Module, source: nn.Module, decay: float) -> None:
 
 def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: np.ndarray, actions: np.ndarray,
                  next_states: np.ndarray, stream_ids: np.ndarray, config: PolicyConfig,
-                 rng: np.random.Generator, ema: GoalPolicy | None = None) -> dict[str, float]:
+                 rng: np.random.Generator, ema: GoalPolicy | None = None,
+                 teleop: np.ndarray | None = None) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
-    batches (and, with ``ema``, the moving average updated after each step). Returns
-    the mean loss and the accuracy on the last batches."""
+    batches (and, with ``ema``, the moving average updated after each step). When
+    ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
+    at one of them. Returns the mean loss and the accuracy on the last batches."""
     ends = stream_ends(stream_ids)
+    demo_rows = np.flatnonzero(teleop) if teleop is not None else np.zeros(0, dtype=np.int64)
     s_t = as_tensor(states)
     ns_t = as_tensor(next_states)
     a_t = torch.as_tensor(np.array(actions, dtype=np.int64))
     losses, accs = [], []
     policy.train()
     for _ in range(config.updates_per_round):
-        t1, t2 = hindsight_indices(ends, config.relabel_window, config.batch_size, rng)
+        t1, t2 = mixed_hindsight_indices(ends, config.relabel_window, config.batch_size, rng, demo_rows,
+                                         config.demo_fraction)
         t1_t = torch.as_tensor(t1)
         logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
         loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)

@@ -27,17 +27,31 @@ def stream_ends(stream_ids: np.ndarray) -> np.ndarray:
     return ends
 
 
-def hindsight_indices(ends: np.ndarray, window: int, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (t1, t2) with t1 <= t2 <= ends[t1] and t2 - t1 < window, t1 uniform."""
+def hindsight_indices(ends: np.ndarray, window: int, batch: int, rng: np.random.Generator,
+                      pool: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (t1, t2) with t1 <= t2 <= ends[t1] and t2 - t1 < window, t1 uniform over
+    the rows (over ``pool``, row indices, when given)."""
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     n = len(ends)
-    if n == 0:
+    if n == 0 or (pool is not None and len(pool) == 0):
         raise ValueError("cannot relabel an empty buffer")
-    t1 = rng.integers(0, n, size=batch)
+    t1 = rng.integers(0, n, size=batch) if pool is None else np.asarray(pool)[rng.integers(0, len(pool), size=batch)]
     hi = np.minimum(t1 + window - 1, ends[t1])
     t2 = t1 + np.floor(rng.random(batch) * (hi - t1 + 1)).astype(np.int64)
     return t1, t2
+
+
+def mixed_hindsight_indices(ends: np.ndarray, window: int, batch: int, rng: np.random.Generator,
+                            demo_rows: np.ndarray, demo_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """``hindsight_indices`` where ``round(demo_fraction * batch)`` of the pairs start at
+    one of ``demo_rows`` (none when there are no demo rows) and the rest anywhere."""
+    n_demo = int(round(demo_fraction * batch)) if len(demo_rows) else 0
+    t1, t2 = hindsight_indices(ends, window, batch - n_demo, rng)
+    if not n_demo:
+        return t1, t2
+    d1, d2 = hindsight_indices(ends, window, n_demo, rng, pool=demo_rows)
+    return np.concatenate([d1, t1]), np.concatenate([d2, t2])
 
 
 def relabel_batch(states: np.ndarray, actions: np.ndarray, next_states: np.ndarray, ends: np.ndarray,

@@ -16,6 +16,7 @@ class Buffer:
     actions: np.ndarray
     next_states: np.ndarray
     stream_ids: np.ndarray
+    teleop: np.ndarray  # the step was teleoperated (a warm-start demo)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -38,6 +39,7 @@ def shard_frame(run_id: str, shard_id: int, out: dict[str, np.ndarray], state_di
         "action": out["action"],
         "direction": out["direction"],
         "random_exploration": out["random"],
+        "teleop": out["teleop"],
         "oracle_distance": out["oracle_distance"],
         "is_success": out["success"],
     })
@@ -60,11 +62,13 @@ def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, 
             break
     if not frames:
         empty = np.zeros((0, state_dim))
-        return Buffer(empty, np.zeros(0, dtype=np.int64), empty, np.zeros(0, dtype=np.int64))
+        return Buffer(empty, np.zeros(0, dtype=np.int64), empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
     df = pd.concat(frames[::-1], ignore_index=True).tail(max_rows)
     return Buffer(
         states=frame_states(df, "obs", state_dim),
         actions=df["action"].to_numpy(dtype=np.int64),
         next_states=frame_states(df, "next_obs", state_dim),
         stream_ids=df["shard_id"].to_numpy(dtype=np.int64),
+        teleop=(df["teleop"].to_numpy(dtype=bool) if "teleop" in df.columns  # shards from before the column
+                else np.zeros(len(df), dtype=bool)),
     )

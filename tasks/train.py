@@ -53,7 +53,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
     metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng,
-                         ema=ema)
+                         ema=ema, teleop=buf.teleop)
     store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0),
                                                ema=ema))
     metrics["buffer_rows"] = float(len(buf))

@@ -11,7 +11,7 @@ from gear_core.density import TabularDensity
 from gear_core.exploration import ExplorerCarry, choose_subgoal, demonstrate, explore, ExplorationStats
 from gear_core.policy import GoalPolicy, ema_update, relabel_loss, train_policy
 from gear_core.proximity import ProximityModel, bradley_terry_loss, bradley_terry_prob, train_proximity
-from gear_core.relabel import hindsight_indices, relabel_batch, remove_stationary, stream_ends
+from gear_core.relabel import hindsight_indices, mixed_hindsight_indices, relabel_batch, remove_stationary, stream_ends
 from gear_core.subgoals import sample_subgoal
 from envs import make_env
 
@@ -315,3 +315,16 @@ def test_demonstrate_stores_teleoperated_trajectories_that_alternate_goals():
     assert np.allclose(out["state"][1:], out["next_state"][:-1])  # one unbroken stream, nothing dropped
     _, _, capped = demonstrate(env, 2, carry, max_steps=30)
     assert capped.steps_taken == 30 and capped.goals_reached == 0
+
+
+def test_a_demo_fraction_of_each_batch_starts_at_a_teleoperated_row():
+    ends = stream_ends(np.repeat([0, 1], [500, 500]))
+    demo = np.arange(490, 510)  # across the stream boundary
+    rng = np.random.default_rng(0)
+    t1, t2 = mixed_hindsight_indices(ends, 40, 200, rng, demo, 0.25)
+    assert len(t1) == 200 and np.isin(t1, demo).sum() >= 50 and np.isin(t1[:50], demo).all()
+    assert ((t2 >= t1) & (t2 <= ends[t1]) & (t2 - t1 < 40)).all()  # windows stay inside their streams
+    t1, _ = mixed_hindsight_indices(ends, 40, 200, rng, np.zeros(0, dtype=np.int64), 0.25)
+    assert len(t1) == 200  # no demos: the whole batch uniform
+    with pytest.raises(ValueError, match="demo_fraction must be in"):
+        PolicyConfig(demo_fraction=1.0)
