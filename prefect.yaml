@@ -63,7 +63,7 @@ deployments:
 
   - name: pusher-gear
     <<: *run_defaults
-    description: GEAR on Block Pusher (MuJoCo) with oracle labels.
+    description: GEAR on Block Pusher (MuJoCo) with oracle labels, warm-started by 10 teleoperated demos.
     tags: [gear, pusher]
     parameters:
       env: pusher
@@ -73,6 +73,9 @@ deployments:
       seed: 0
       data_dir: ./gear-data
       run_id: pusher-gear-seed0
+      overrides:
+        demos: 10
+        policy.demo_fraction: 0.25
 
   - name: kitchen-gear
     <<: *run_defaults

@@ -28,3 +28,13 @@ def test_every_env_has_a_deployment_and_harvest_is_scheduled():
     assert set(available_envs()) <= envs
     harvest = next(d for d in DEPLOYMENTS if d["name"] == "harvest-labels")
     assert harvest["schedules"][0]["interval"] <= 600
+
+
+def test_deployment_overrides_build_a_valid_config():
+    from flows.gear_flow import build_config
+
+    for d in DEPLOYMENTS:
+        p = d.get("parameters", {})
+        if "env" in p and "overrides" in p:
+            config = build_config(p["env"], p["method"], p["labeler"], p["steps"], p["seed"], p["overrides"])
+            assert config.to_params()["demos"] == str(p["overrides"].get("demos", 0)), d["name"]

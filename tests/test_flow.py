@@ -202,8 +202,9 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
     if env_name == "pusher":  # the warm start begins with the teleoperated demo, then random steps
         warm = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000000.parquet"))
         demo = warm[warm["episode"] == 0]
-        assert demo["is_success"].iloc[-1] and not demo["random_exploration"].any()
-        assert warm[warm["episode"] > 0]["random_exploration"].all() and len(demo) > 60
+        assert demo["is_success"].iloc[-1] and demo["teleop"].all() and not demo["random_exploration"].any()
+        rest = warm[warm["episode"] > 0]
+        assert rest["random_exploration"].all() and not rest["teleop"].any() and len(demo) > 60
 
 
 def test_label_serve_refuses_an_unknown_run(tiny_run, capsys):
