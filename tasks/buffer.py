@@ -69,6 +69,7 @@ def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, 
         actions=df["action"].to_numpy(dtype=np.int64),
         next_states=frame_states(df, "next_obs", state_dim),
         stream_ids=df["shard_id"].to_numpy(dtype=np.int64),
-        teleop=(df["teleop"].to_numpy(dtype=bool) if "teleop" in df.columns  # shards from before the column
+        # shards written before the column have none (NaN once concatenated): not teleoperated
+        teleop=(df["teleop"].fillna(False).to_numpy(dtype=bool) if "teleop" in df.columns
                 else np.zeros(len(df), dtype=bool)),
     )

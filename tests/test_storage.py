@@ -72,3 +72,15 @@ def test_open_store_rejects_what_it_cannot_use(tmp_path):
         open_store(str(tmp_path / "file" / "sub"))
     with pytest.raises(ValueError, match="names no bucket"):
         open_store("s3:///prefix")
+
+
+def test_the_buffer_reads_teleop_marks_and_shards_written_before_the_column(tmp_path):
+    from tasks.buffer import load_buffer
+
+    run = RunStore(LocalBlobStore(tmp_path), "run-1")
+    rows = {"obs_0": np.arange(4.0), "next_obs_0": np.arange(1.0, 5.0), "action": np.arange(4)}
+    run.write_shard(0, pd.DataFrame(rows | {"shard_id": 0, "teleop": [True, True, False, False]}))
+    run.write_shard(1, pd.DataFrame(rows | {"shard_id": 1}))  # an older shard: no teleop column
+    buf = load_buffer(run, 1)
+    assert buf.teleop.tolist() == [True, True, False, False] + [False] * 4
+    assert buf.stream_ids.tolist() == [0] * 4 + [1] * 4
