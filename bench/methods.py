@@ -1,7 +1,7 @@
 """Benchmark: gear, huge and gcsl on one env (Four Rooms by default), several seeds, one step budget.
 
     .venv/bin/python bench/methods.py --steps 20000 --seeds 0 1 2 --jobs 2
-    .venv/bin/python bench/methods.py --env pusher --steps 30000 --seeds 0
+    .venv/bin/python bench/methods.py --env pusher --steps 30000 --seeds 0 1 2 --set demos=10 --set policy.demo_fraction=0.25
     .venv/bin/python bench/methods.py --env locobot --steps 60000 --seeds 0 1 --set policy.updates_per_round=600
 
 Every run is a real `gear run` (Prefect flow, Parquet shards, MLflow), in its own
