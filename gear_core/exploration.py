@@ -148,6 +148,8 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
     carry = ExplorerCarry(carry.direction, carry.episode)
     steps = 0
     for _ in range(n_trajectories):
+        if steps >= max_steps:
+            break
         goal = env.forward_goal if carry.direction == 0 else env.backward_goal
         env.set_goal(goal)
         for t, action in enumerate(env.teleop_actions(carry.direction)):

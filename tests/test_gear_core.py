@@ -313,8 +313,9 @@ def test_demonstrate_stores_teleoperated_trajectories_that_alternate_goals():
     assert (out["direction"][first] == 0).all() and (out["direction"][~first] == 1).all()
     assert out["success"][first][-1] and out["success"][~first][-1]
     assert np.allclose(out["state"][1:], out["next_state"][:-1])  # one unbroken stream, nothing dropped
-    _, _, capped = demonstrate(env, 2, carry, max_steps=30)
+    _, after, capped = demonstrate(env, 2, carry, max_steps=30)
     assert capped.steps_taken == 30 and capped.goals_reached == 0
+    assert capped.episodes == 1 and (after.direction, after.episode) == (1, 10)  # the second never started
 
 
 def test_a_demo_fraction_of_each_batch_starts_at_a_teleoperated_row():
