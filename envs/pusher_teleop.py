@@ -96,6 +96,8 @@ def teleop_actions(env: PusherEnv, direction: int, max_steps: int = 225) -> Iter
     """Yields the operator's next action given ``env``'s current state (the caller
     steps the env between yields): the forward route (``direction`` 0) or the way back
     to the initial state (1)."""
+    if direction not in (0, 1):
+        raise ValueError(f"direction must be 0 (to the task goal) or 1 (back to the initial state), got {direction!r}")
     route = FORWARD_ROUTE if direction == 0 else BACKWARD_ROUTE
     goal = env.forward_goal if direction == 0 else env.backward_goal
     steps = 0
@@ -104,7 +106,7 @@ def teleop_actions(env: PusherEnv, direction: int, max_steps: int = 225) -> Iter
         push = np.zeros(2)
         push[axis] = sign
         action = _push_action(push)
-        stuck = 0
+        stuck = 0  # times in this segment no finger move got closer: after 4 the operator gives up
         while steps < max_steps:
             s = env.state
             if env.is_success(s, goal) or sign * (s[2 + axis] - target) >= 0:

@@ -6,7 +6,8 @@ Each round::
                --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge)
                --> train_policy(r) --> evaluate(r)                 (every few rounds)
 
-Round 0 is the warm start: random exploration seeds the buffer, then every model is
+Round 0 is the warm start: the teleoperated demos (``demos``) and random exploration
+seed the buffer, then every model is
 trained on it. Progress lives in storage (shards, checkpoints, run.json) and MLflow,
 so killing the flow at any moment and starting it again with the same ``run_id``
 continues the same run: same MLflow run, same step counter, the robot where the last
@@ -66,6 +67,9 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     if config.demos and not has_teleop(env):
         raise ValueError(f"demos={config.demos}: env {env!r} has no teleoperation script; "
                          f"envs that take demos: {', '.join(teleop_envs()) or 'none'}")
+    if config.policy.demo_fraction and not config.demos:
+        raise ValueError(f"policy.demo_fraction={config.policy.demo_fraction} needs demos > 0 "
+                         "(the share of each batch drawn from the teleoperated demos)")
     if config.density.bins and len(config.density.bins) != state_dim:
         raise ValueError(f"density.bins {config.density.bins} must give one count per state dimension "
                          f"of {env} ({state_dim}), or be empty for the env's own")
@@ -73,8 +77,10 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
 
 
 def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id: str | None,
-             s3_endpoint_url: str | None = None) -> tuple[RunContext, int]:
-    """A new run, or the existing run ``run_id`` resumed. Returns (context, first round to do)."""
+             s3_endpoint_url: str | None = None, overridden: tuple[str, ...] = ()) -> tuple[RunContext, int]:
+    """A new run, or the existing run ``run_id`` resumed (with its stored config; only
+    the step budget may grow, and an ``overridden`` field that differs from the stored
+    run is refused). Returns (context, first round to do)."""
     store = open_store(data_dir, endpoint_url=s3_endpoint_url)
     tracking_uri = tracking_uri or default_tracking_uri(data_dir)
     client = client_for(tracking_uri)
@@ -87,6 +93,12 @@ def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id:
             if getattr(stored, field) != getattr(config, field):
                 raise ValueError(f"run {run_id!r} exists with {field}={getattr(stored, field)!r}, "
                                  f"not {getattr(config, field)!r}; resume it with the same {field} or pick a new run id")
+        given, kept = config.to_params(), stored.to_params()
+        changed = [k for k in overridden if k != "steps" and given.get(k) != kept.get(k)]
+        if changed:
+            raise ValueError(f"run {run_id!r} exists with " + ", ".join(f"{k}={kept.get(k)}" for k in changed)
+                             + ", not " + ", ".join(f"{given.get(k)}" for k in changed)
+                             + "; a resumed run keeps its config: drop these overrides or pick a new run id")
         config = replace(stored, steps=config.steps)  # a resumed run may be given a larger budget
         mlflow_run_id = state["mlflow_run_id"]
         client.update_run(mlflow_run_id, status="RUNNING")
@@ -156,7 +168,7 @@ def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = 
     """Train one goal-conditioned policy reset-free, with labels from ``labeler``."""
     logger = get_run_logger()
     config = build_config(env, method, labeler, steps, seed, overrides)
-    ctx, first = open_run(config, data_dir, tracking_uri, run_id, s3_endpoint_url)
+    ctx, first = open_run(config, data_dir, tracking_uri, run_id, s3_endpoint_url, tuple(overrides or ()))
     config = ctx.config
     logger.info("run %s (MLflow run %s): rounds %d..%d", ctx.run_id, ctx.mlflow_run_id, first, config.n_rounds)
     client = ctx.mlflow

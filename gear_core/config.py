@@ -192,7 +192,7 @@ class RunConfig:
             raise ValueError(f"steps (the env-step budget) must be a positive integer, got {self.steps!r}")
         if self.round_steps <= 0 or self.warmup_steps < 0:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
-        if not isinstance(self.demos, int) or self.demos < 0:
+        if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 0:
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
         if self.labels_per_round < 0 or self.max_labels < 0:
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")

@@ -97,6 +97,15 @@ class _Recorder:
         for i in range(max(0, len(self.stalled) - n), len(self.stalled)):
             self.stalled[i] = True
 
+    def finish(self, stats: ExplorationStats) -> dict[str, np.ndarray]:
+        """The steps to store: those that moved the robot and were not cut as stalled
+        (``stats`` gets the counts)."""
+        out = self.arrays()
+        keep = (np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9) & ~np.asarray(self.stalled, dtype=bool)
+        stats.steps_taken = len(keep)
+        stats.steps_stored = int(keep.sum())
+        return {k: v[keep] for k, v in out.items()}
+
     def arrays(self) -> dict[str, np.ndarray]:
         d = self.state_dim
         out = {}
@@ -165,11 +174,7 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
         carry.direction ^= 1
         carry.episode += 1
         stats.episodes += 1
-    out = rec.arrays()
-    keep = np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9
-    stats.steps_taken = len(keep)
-    stats.steps_stored = int(keep.sum())
-    return {k: v[keep] for k, v in out.items()}, carry, stats
+    return rec.finish(stats), carry, stats
 
 
 def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _Proximity | None,
@@ -234,10 +239,4 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
         carry.direction ^= 1
         carry.episode += 1
         stats.episodes += 1
-    out = rec.arrays()
-    moved = np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9
-    keep = moved & ~np.asarray(rec.stalled, dtype=bool)
-    stats.steps_taken = len(moved)
-    stats.steps_stored = int(keep.sum())
-    out = {k: v[keep] for k, v in out.items()}
-    return out, carry, stats
+    return rec.finish(stats), carry, stats

@@ -42,6 +42,7 @@ class GoalConditionedMLP(nn.Module):
         self.register_buffer("half_range", torch.tensor(np.maximum((np.asarray(state_high) - np.asarray(state_low)) / 2, 1e-6), dtype=torch.float32))
         periodic = set(int(i) for i in periodic_dims)
         goal_keep = sorted(set(int(i) for i in goal_dims)) or list(range(d))
+        self.layout = {"periodic_dims": tuple(sorted(periodic)), "goal_dims": tuple(sorted(set(int(i) for i in goal_dims)))}
         # (linear columns, periodic columns) of a state and of a goal, fixed at build time
         self._state_cols = _split_columns(range(d), periodic)
         self._goal_cols = _split_columns(goal_keep, periodic)

@@ -29,13 +29,33 @@ def _from_bytes(data: bytes) -> dict:
     return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
 
 
-def _net_dict(net: NetworkConfig) -> dict:
-    return {"hidden": list(net.hidden), "fourier_scale": net.fourier_scale}
+def _net_dict(net: NetworkConfig, model: torch.nn.Module) -> dict:
+    layout = model.model.layout  # the input layout the network was built with
+    return {"hidden": list(net.hidden), "fourier_scale": net.fourier_scale,
+            "periodic_dims": list(layout["periodic_dims"]), "goal_dims": list(layout["goal_dims"])}
+
+
+def _layout(ck: dict) -> dict[str, tuple[int, ...]]:
+    """The input layout the checkpoint's network was built with (checkpoints from before
+    the layout was stored: the env's current one)."""
+    net = ck["network"]
+    if "goal_dims" in net:
+        return {"periodic_dims": tuple(net["periodic_dims"]), "goal_dims": tuple(net["goal_dims"])}
+    return env_spec(ck["env"]).network_layout
+
+
+def _load_weights(model: torch.nn.Module, weights: dict, ck: dict) -> None:
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as exc:
+        raise ValueError(f"a {ck['kind']} checkpoint of env {ck['env']!r} does not fit the network this code builds "
+                         f"for it (the env's input layout changed since it was written; start a new run): "
+                         f"{str(exc).splitlines()[-1].strip()}") from exc
 
 
 def policy_to_bytes(policy: GoalPolicy, optimizer, env_name: str, config: PolicyConfig, seed: int,
                     ema: GoalPolicy | None = None) -> bytes:
-    return _to_bytes({"kind": "policy", "env": env_name, "network": _net_dict(config.network), "seed": seed,
+    return _to_bytes({"kind": "policy", "env": env_name, "network": _net_dict(config.network, policy), "seed": seed,
                       "model": policy.state_dict(), "ema": ema.state_dict() if ema is not None else None,
                       "optimizer": optimizer.state_dict() if optimizer else None})
 
@@ -52,15 +72,15 @@ def policy_from_bytes(data: bytes, config: PolicyConfig | None = None, weights: 
     spec = env_spec(ck["env"])
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     cfg = PolicyConfig(network=net) if config is None else config
-    policy = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, int(ck["seed"]), **spec.network_layout)
+    policy = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, int(ck["seed"]), **_layout(ck))
     use_ema = weights == "acting" and ck.get("ema") is not None
-    policy.load_state_dict(ck["ema"] if use_ema else ck["model"])
+    _load_weights(policy, ck["ema"] if use_ema else ck["model"], ck)
     policy.eval()
     return policy, ck
 
 
 def proximity_to_bytes(model: ProximityModel, optimizer, env_name: str, config: ProximityConfig, seed: int) -> bytes:
-    return _to_bytes({"kind": "proximity", "env": env_name, "network": _net_dict(config.network), "seed": seed,
+    return _to_bytes({"kind": "proximity", "env": env_name, "network": _net_dict(config.network, model), "seed": seed,
                       "model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer else None})
 
 
@@ -70,8 +90,8 @@ def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
         raise ValueError(f"not a proximity checkpoint (kind={ck.get('kind')!r})")
     spec = env_spec(ck["env"])
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
-    model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]), **spec.network_layout)
-    model.load_state_dict(ck["model"])
+    model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]), **_layout(ck))
+    _load_weights(model, ck["model"], ck)
     model.eval()
     return model, ck
 

@@ -51,7 +51,9 @@ def frame_states(df: pd.DataFrame, prefix: str, state_dim: int) -> np.ndarray:
 
 
 def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, max_rows: int = 250_000) -> Buffer:
-    """The most recent shards (up to ``upto_shard``), at most ``max_rows`` rows."""
+    """The most recent shards (up to ``upto_shard``), at most ``max_rows`` rows, and the
+    warm start's teleoperated demos always (as a stream of their own once the rest of
+    their shard has aged out)."""
     ids = [i for i in store.shard_ids() if upto_shard is None or i <= upto_shard]
     frames, rows = [], 0
     for i in reversed(ids):
@@ -64,12 +66,24 @@ def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, 
         empty = np.zeros((0, state_dim))
         return Buffer(empty, np.zeros(0, dtype=np.int64), empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
     df = pd.concat(frames[::-1], ignore_index=True).tail(max_rows)
+    oldest = frames[-1] if len(frames) == len(ids) else store.read_shard(ids[0])
+    if "teleop" in oldest.columns and int((df["shard_id"] == ids[0]).sum()) < len(oldest):
+        demos = oldest[_teleop_mask(oldest)]
+        if len(demos):  # some of the warm start aged out: its demos stay, as their own stream
+            rest = df[~((df["shard_id"] == ids[0]).to_numpy() & _teleop_mask(df))]
+            df = pd.concat([demos.assign(shard_id=-1), rest], ignore_index=True)
     return Buffer(
         states=frame_states(df, "obs", state_dim),
         actions=df["action"].to_numpy(dtype=np.int64),
         next_states=frame_states(df, "next_obs", state_dim),
         stream_ids=df["shard_id"].to_numpy(dtype=np.int64),
-        # shards written before the column have none (NaN once concatenated): not teleoperated
-        teleop=(df["teleop"].fillna(False).to_numpy(dtype=bool) if "teleop" in df.columns
-                else np.zeros(len(df), dtype=bool)),
+        teleop=_teleop_mask(df),
     )
+
+
+def _teleop_mask(df: pd.DataFrame) -> np.ndarray:
+    """Rows that were teleoperated; shards written before the column have none (NaN
+    once concatenated with newer ones): not teleoperated."""
+    if "teleop" not in df.columns:
+        return np.zeros(len(df), dtype=bool)
+    return df["teleop"].fillna(False).to_numpy(dtype=bool)

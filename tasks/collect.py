@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from gear_core.exploration import ExplorerCarry, demonstrate, explore
@@ -54,13 +54,20 @@ def collect(ctx: RunContext, round_index: int) -> dict:
         proximity = load_latest_proximity(ctx, upto_round=round_index - 1) if c.uses_labels else None
         density = load_latest_density(ctx, upto_round=round_index - 1) if c.uses_density else None
         candidates = load_buffer(store, spec.state_dim, upto_shard=round_index - 1).next_states
-    demo = None
+    demo, demo_metrics = None, {}
     if round_index == 0 and c.demos:
         demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)
         n -= demo_stats.steps_taken
+        demo_metrics = {"demo_trajectories": float(demo_stats.episodes), "demo_steps": float(demo_stats.steps_taken),
+                        "demo_goals_reached": float(demo_stats.goals_reached)}
+        if demo_stats.episodes < c.demos or n == 0:
+            get_run_logger().warning(
+                f"the {c.warmup_steps} warm-up steps ended the teleoperated demos after {demo_stats.episodes} of "
+                f"{c.demos} trajectories (the last one possibly cut short); raise warmup_steps for all of them")
     out, carry, stats = explore(env, n, c.method, policy, proximity, density, c.density.threshold, candidates,
                                 c.exploration, rng, carry)
     if demo is not None:
         out = {k: np.concatenate([demo[k], out[k]]) for k in out}
     store.write_shard(round_index, shard_frame(store.run_id, round_index, out, spec.state_dim))
-    return {"shard_id": round_index, "rows": len(out["action"]), "skipped": False, "metrics": stats.as_metrics()}
+    metrics = (stats.as_metrics() if stats.steps_taken else {}) | demo_metrics
+    return {"shard_id": round_index, "rows": len(out["action"]), "skipped": False, "metrics": metrics}

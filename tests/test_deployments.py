@@ -36,5 +36,6 @@ def test_deployment_overrides_build_a_valid_config():
     for d in DEPLOYMENTS:
         p = d.get("parameters", {})
         if "env" in p and "overrides" in p:
-            config = build_config(p["env"], p["method"], p["labeler"], p["steps"], p["seed"], p["overrides"])
-            assert config.to_params()["demos"] == str(p["overrides"].get("demos", 0)), d["name"]
+            params = build_config(p["env"], p["method"], p["labeler"], p["steps"], p["seed"], p["overrides"]).to_params()
+            for key, value in p["overrides"].items():
+                assert params[key] == str(value), (d["name"], key)

@@ -135,6 +135,8 @@ def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, c
             in capsys.readouterr().err)
     assert cli_main(["run", "--env", "pusher", "--set", "demos=-1", "--data-dir", str(tmp_path)]) == 2
     assert "demos (teleoperated warm-start trajectories) must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert cli_main(["run", "--env", "pusher", "--set", "policy.demo_fraction=0.25", "--data-dir", str(tmp_path)]) == 2
+    assert "policy.demo_fraction=0.25 needs demos > 0" in capsys.readouterr().err
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     assert cli_main(["run", "--data-dir", str(blocker / "data")]) == 2
@@ -146,6 +148,10 @@ def test_resuming_with_another_method_is_refused_and_keeps_the_data(tiny_run, ca
     before = sorted(glob.glob(os.path.join(data_dir, "runs/tiny/**/*"), recursive=True))
     assert cli_main(["run", "--run-id", "tiny", "--method", "huge", "--seed", "3", "--data-dir", data_dir]) == 2
     assert "run 'tiny' exists with method='gear', not 'huge'" in capsys.readouterr().err
+    assert cli_main(["run", "--run-id", "tiny", "--seed", "3", "--data-dir", data_dir,
+                     "--set", "policy.updates_per_round=20", "--set", "policy.lr=0.001"]) == 2
+    assert ("run 'tiny' exists with policy.lr=0.0005, not 0.001; a resumed run keeps its config"
+            in capsys.readouterr().err)
     assert sorted(glob.glob(os.path.join(data_dir, "runs/tiny/**/*"), recursive=True)) == before
 
 
@@ -205,6 +211,8 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
         assert demo["is_success"].iloc[-1] and demo["teleop"].all() and not demo["random_exploration"].any()
         rest = warm[warm["episode"] > 0]
         assert rest["random_exploration"].all() and not rest["teleop"].any() and len(demo) > 60
+        first = client.get_metric_history(run.info.run_id, "demo_goals_reached")
+        assert [(m.step, m.value) for m in first] == [(150, 1.0)]
 
 
 def test_label_serve_refuses_an_unknown_run(tiny_run, capsys):

@@ -84,3 +84,49 @@ def test_the_buffer_reads_teleop_marks_and_shards_written_before_the_column(tmp_
     buf = load_buffer(run, 1)
     assert buf.teleop.tolist() == [True, True, False, False] + [False] * 4
     assert buf.stream_ids.tolist() == [0] * 4 + [1] * 4
+
+
+def test_the_warm_start_demos_stay_in_the_buffer_when_their_shard_ages_out(tmp_path):
+    from tasks.buffer import load_buffer
+
+    run = RunStore(LocalBlobStore(tmp_path), "run-1")
+    for i in range(3):
+        n = 10
+        run.write_shard(i, pd.DataFrame({"obs_0": np.arange(n) + 100.0 * i, "next_obs_0": np.arange(1, n + 1) + 100.0 * i,
+                                         "action": np.full(n, i), "shard_id": i,
+                                         "teleop": [i == 0 and k < 4 for k in range(n)]}))
+    buf = load_buffer(run, 1, max_rows=15)  # shards 2 and half of 1: shard 0 aged out
+    assert buf.teleop.tolist() == [True] * 4 + [False] * 15
+    assert buf.stream_ids.tolist() == [-1] * 4 + [1] * 5 + [2] * 10  # the demos are a stream of their own
+    assert buf.states[:4, 0].tolist() == [0.0, 1.0, 2.0, 3.0]
+    whole = load_buffer(run, 1, max_rows=100)  # nothing aged out: nothing added
+    assert len(whole) == 30 and whole.teleop.sum() == 4 and (whole.stream_ids >= 0).all()
+    part = load_buffer(run, 1, max_rows=25)  # the demo half of shard 0 aged out, its rest kept
+    assert part.teleop.sum() == 4 and len(part) == 29 and part.stream_ids[:4].tolist() == [-1] * 4
+
+
+def test_a_checkpoint_loads_with_the_layout_it_was_written_with(tmp_path):
+    import io
+
+    import torch
+
+    from gear_core.config import NetworkConfig, PolicyConfig
+    from gear_core.policy import GoalPolicy
+    from infra.checkpoints import policy_from_bytes, policy_to_bytes
+    from envs import env_spec
+
+    spec = env_spec("pusher")
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(8,), fourier_scale=2))
+    old = GoalPolicy(spec.low, spec.high, spec.n_actions, cfg, 0)  # all four goal dims, as before goal_dims
+    loaded, _ = policy_from_bytes(policy_to_bytes(old, None, "pusher", cfg, 0))
+    assert loaded.model.layout == {"periodic_dims": (), "goal_dims": ()}
+    s, g = np.zeros((3, 4)), np.ones((3, 4))
+    assert torch.equal(loaded.logits(torch.tensor(s, dtype=torch.float32), torch.tensor(g, dtype=torch.float32)),
+                       old.logits(torch.tensor(s, dtype=torch.float32), torch.tensor(g, dtype=torch.float32)))
+    ck = torch.load(io.BytesIO(policy_to_bytes(old, None, "pusher", cfg, 0)), weights_only=True)
+    for k in ("periodic_dims", "goal_dims"):  # a checkpoint from before the layout was stored
+        del ck["network"][k]
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    with pytest.raises(ValueError, match="a policy checkpoint of env 'pusher' does not fit the network"):
+        policy_from_bytes(buf.getvalue())
