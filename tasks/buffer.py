@@ -50,10 +50,12 @@ def frame_states(df: pd.DataFrame, prefix: str, state_dim: int) -> np.ndarray:
     return df[state_columns(prefix, state_dim)].to_numpy(dtype=np.float64)
 
 
-def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, max_rows: int = 250_000) -> Buffer:
-    """The most recent shards (up to ``upto_shard``), at most ``max_rows`` rows, and the
-    warm start's teleoperated demos always (as a stream of their own once the rest of
-    their shard has aged out)."""
+def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, max_rows: int = 250_000,
+                keep_demos: bool = False) -> Buffer:
+    """The most recent shards (up to ``upto_shard``), at most ``max_rows`` rows; with
+    ``keep_demos`` (a run warm-started with demos) the warm start's teleoperated demos
+    always, as a stream of their own once the rest of their shard has aged out (the
+    one case that reads shard 0 again)."""
     ids = [i for i in store.shard_ids() if upto_shard is None or i <= upto_shard]
     frames, rows = [], 0
     for i in reversed(ids):
@@ -66,8 +68,9 @@ def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, 
         empty = np.zeros((0, state_dim))
         return Buffer(empty, np.zeros(0, dtype=np.int64), empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
     df = pd.concat(frames[::-1], ignore_index=True).tail(max_rows)
-    oldest = frames[-1] if len(frames) == len(ids) else store.read_shard(ids[0])
-    if "teleop" in oldest.columns and int((df["shard_id"] == ids[0]).sum()) < len(oldest):
+    shard0_read = len(frames) == len(ids)
+    if keep_demos and (not shard0_read or len(df) < rows):  # some of shard 0 aged out
+        oldest = frames[-1] if shard0_read else store.read_shard(ids[0])
         demos = oldest[_teleop_mask(oldest)]
         if len(demos):  # some of the warm start aged out: its demos stay, as their own stream
             rest = df[~((df["shard_id"] == ids[0]).to_numpy() & _teleop_mask(df))]

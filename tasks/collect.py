@@ -53,7 +53,7 @@ def collect(ctx: RunContext, round_index: int) -> dict:
         policy = load_latest_policy(ctx, upto_round=round_index - 1)
         proximity = load_latest_proximity(ctx, upto_round=round_index - 1) if c.uses_labels else None
         density = load_latest_density(ctx, upto_round=round_index - 1) if c.uses_density else None
-        candidates = load_buffer(store, spec.state_dim, upto_shard=round_index - 1).next_states
+        candidates = load_buffer(store, spec.state_dim, upto_shard=round_index - 1, keep_demos=c.demos > 0).next_states
     demo, demo_metrics = None, {}
     if round_index == 0 and c.demos:
         demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)

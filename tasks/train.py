@@ -49,7 +49,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
         if ck is not None and ck.get("ema") is not None:
             ema.load_state_dict(ck["ema"])
     optimizer = resumed_adam(policy, c.policy.lr, ck)
-    buf: Buffer = load_buffer(store, spec.state_dim, upto_shard=round_index)
+    buf: Buffer = load_buffer(store, spec.state_dim, upto_shard=round_index, keep_demos=c.demos > 0)
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
     metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng,

@@ -95,13 +95,13 @@ def test_the_warm_start_demos_stay_in_the_buffer_when_their_shard_ages_out(tmp_p
         run.write_shard(i, pd.DataFrame({"obs_0": np.arange(n) + 100.0 * i, "next_obs_0": np.arange(1, n + 1) + 100.0 * i,
                                          "action": np.full(n, i), "shard_id": i,
                                          "teleop": [i == 0 and k < 4 for k in range(n)]}))
-    buf = load_buffer(run, 1, max_rows=15)  # shards 2 and half of 1: shard 0 aged out
+    buf = load_buffer(run, 1, max_rows=15, keep_demos=True)  # shards 2 and half of 1: shard 0 aged out
     assert buf.teleop.tolist() == [True] * 4 + [False] * 15
     assert buf.stream_ids.tolist() == [-1] * 4 + [1] * 5 + [2] * 10  # the demos are a stream of their own
     assert buf.states[:4, 0].tolist() == [0.0, 1.0, 2.0, 3.0]
-    whole = load_buffer(run, 1, max_rows=100)  # nothing aged out: nothing added
+    whole = load_buffer(run, 1, max_rows=100, keep_demos=True)  # nothing aged out: nothing added
     assert len(whole) == 30 and whole.teleop.sum() == 4 and (whole.stream_ids >= 0).all()
-    part = load_buffer(run, 1, max_rows=25)  # the demo half of shard 0 aged out, its rest kept
+    part = load_buffer(run, 1, max_rows=25, keep_demos=True)  # the demo half of shard 0 aged out, its rest kept
     assert part.teleop.sum() == 4 and len(part) == 29 and part.stream_ids[:4].tolist() == [-1] * 4
 
 
