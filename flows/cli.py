@@ -24,6 +24,30 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _count(option: str, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; give the number of {what}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{option} {value} is not accepted: give at least 1")
+        return value
+
+    return parse
+
+
+def add_task_runner_arguments(parser: argparse.ArgumentParser) -> None:
+    from flows.task_runners import TASK_RUNNERS
+
+    parser.add_argument("--task-runner", default="threads", choices=TASK_RUNNERS,
+                        help="where tasks run: Prefect's threads (default) or a Dask cluster")
+    parser.add_argument("--dask-address", default=None, metavar="tcp://HOST:PORT",
+                        help="an existing Dask scheduler (with --task-runner dask); default: a local cluster")
+    parser.add_argument("--dask-workers", type=_count("--dask-workers", "Dask worker processes"), default=None,
+                        help="worker processes of the local Dask cluster (default: one per core)")
+
+
 def set_quiet_defaults() -> None:
     """Environment defaults of every entry point (CLI, tests): quiet Prefect, a patient
     start of its temporary server, no analytics, EGL for MuJoCo. Set values win."""
@@ -52,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--run-id", default=None, help="resume this run (or name a new one)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. --set policy.updates_per_round=100 (JSON values)")
+    run.add_argument("--collectors", type=_count("--collectors", "collectors (robots collecting side by side)"),
+                     default=None, help="robots collecting side by side into one learner (default 1, or the resumed run's)")
+    add_task_runner_arguments(run)
 
     sub.add_parser("envs", help="list the environments")
 
@@ -88,11 +115,15 @@ def cmd_run(args) -> int:
 
     from flows import progress as progress_events
     from flows.gear_flow import build_config, gear_run_flow
+    from flows.task_runners import make_task_runner
     from infra.blob_store import open_store
 
     console = Console(stderr=True)
     overrides = _parse_overrides(args.set)
+    if args.collectors is not None:
+        overrides["collectors"] = args.collectors
     build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
+    runner = make_task_runner(args.task_runner, args.dask_address, args.dask_workers)  # an unreachable cluster fails here
     open_store(args.data_dir)  # an unusable data dir fails here, with its name
     bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
                    TimeElapsedColumn(), console=console, transient=False)
@@ -109,7 +140,7 @@ def cmd_run(args) -> int:
     progress_events.add_listener(on_round)
     try:
         with bar:
-            summary = gear_run_flow(env=args.env, method=args.method, labeler=args.labeler, steps=args.steps,
+            summary = gear_run_flow.with_options(task_runner=runner)(env=args.env, method=args.method, labeler=args.labeler, steps=args.steps,
                                     seed=args.seed, data_dir=args.data_dir, tracking_uri=args.tracking_uri,
                                     run_id=args.run_id, overrides=overrides)
     finally:

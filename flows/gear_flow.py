@@ -2,9 +2,12 @@
 
 Each round::
 
-    collect(r) --> train_density(r)                             (gear)
-               --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge)
-               --> train_policy(r) --> evaluate(r)                 (every few rounds)
+    collect(r, 0..N-1) --> train_density(r)                             (gear)
+                       --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge)
+                       --> train_policy(r) --> evaluate(r)                 (every few rounds)
+                       --> collect(r+1, 0..N-1)        (with collect_ahead, beside round r's training)
+
+One ``collect`` task per collector (robot), each writing shard (r, collector).
 
 Round 0 is the warm start: the teleoperated demos (``demos``) and random exploration
 seed the buffer, then every model is
@@ -37,7 +40,7 @@ from infra.tracking import (
     start_run,
     ui_command,
 )
-from tasks.collect import collect, steps_through_round
+from tasks.collect import collect, collection_metrics, steps_through_round
 from tasks.context import RunContext
 from tasks.evaluate import evaluate
 from tasks.labels import harvest_labels, harvest_metrics, label_metrics, label_request, mturk_hit_ids
@@ -127,19 +130,38 @@ def load_run_context(data_dir: str, run_id: str, s3_endpoint_url: str | None = N
                       s3_endpoint_url=s3_endpoint_url)
 
 
-def run_round(ctx: RunContext, r: int) -> dict[str, float]:
-    """One round of the DAG; returns the round's metrics."""
+def acting_round(config: RunConfig, round_index: int) -> int:
+    """The round whose checkpoints collect(round_index) acts with: the previous one, or
+    with ``collect_ahead`` (collection overlapping the previous round's training) the
+    one before it. -1: none (the warm start)."""
+    if round_index == 0:
+        return -1
+    return round_index - 2 if config.collect_ahead and round_index >= 2 else round_index - 1
+
+
+def submit_collection(ctx: RunContext, r: int, wait_for=None) -> list:
+    """One ``collect`` task per collector for round ``r``, side by side."""
+    return [collect.submit(ctx, r, k, acting_round(ctx.config, r), wait_for=wait_for)
+            for k in range(ctx.config.collectors)]
+
+
+def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[dict[str, float], list | None]:
+    """One round of the DAG; returns the round's metrics and, with ``collect_ahead``,
+    the next round's collection (already running while this round trains)."""
     c = ctx.config
-    collected = collect.submit(ctx, r)
-    futures = {"policy": train_policy.submit(ctx, r, wait_for=[collected])}
+    collected = collected if collected is not None else submit_collection(ctx, r)
+    ahead = None
+    if c.collect_ahead and 1 <= r < c.n_rounds:
+        ahead = submit_collection(ctx, r + 1, wait_for=collected)
+    futures = {"policy": train_policy.submit(ctx, r, wait_for=collected)}
     if c.uses_density:
-        futures["density"] = train_density.submit(ctx, r, wait_for=[collected])
+        futures["density"] = train_density.submit(ctx, r, wait_for=collected)
     if c.uses_labels:
-        requested = label_request.submit(ctx, r, wait_for=[collected])
+        requested = label_request.submit(ctx, r, wait_for=collected)
         harvested = harvest_labels.submit(ctx, r, wait_for=[requested])
         futures["proximity"] = train_proximity.submit(ctx, r, wait_for=[harvested])
         futures["harvest"] = harvested
-    metrics: dict[str, float] = dict(collected.result()["metrics"])
+    metrics: dict[str, float] = collection_metrics([f.result() for f in collected])
     for name, fut in futures.items():
         out = fut.result()
         if name == "harvest":
@@ -157,30 +179,45 @@ def run_round(ctx: RunContext, r: int) -> dict[str, float]:
         log_bytes(ctx.mlflow, ctx.mlflow_run_id, json.dumps(mturk_hit_ids(ctx), indent=1).encode(), "mturk", "hit_ids.json")
     metrics["env_steps"] = float(env_steps)
     metrics["round"] = float(r)
-    return metrics
+    return metrics, ahead
 
 
 @flow(name="gear-run")
 def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = "oracle", steps: int = 30_000,
                   seed: int = 0, data_dir: str = "./gear-data", tracking_uri: str | None = None,
                   run_id: str | None = None, overrides: dict | None = None,
-                  s3_endpoint_url: str | None = None) -> dict:
-    """Train one goal-conditioned policy reset-free, with labels from ``labeler``."""
+                  s3_endpoint_url: str | None = None, collectors: int | None = None) -> dict:
+    """Train one goal-conditioned policy reset-free, with labels from ``labeler`` and
+    ``collectors`` robots collecting side by side (default 1, or the resumed run's).
+    The tasks run on the flow's task runner (threads by default; the CLI's
+    ``--task-runner dask`` gives them a Dask cluster)."""
     logger = get_run_logger()
+    overrides = dict(overrides or {})
+    if collectors is not None:
+        overrides["collectors"] = collectors
     config = build_config(env, method, labeler, steps, seed, overrides)
-    ctx, first = open_run(config, data_dir, tracking_uri, run_id, s3_endpoint_url, tuple(overrides or ()))
+    ctx, first = open_run(config, data_dir, tracking_uri, run_id, s3_endpoint_url, tuple(overrides))
     config = ctx.config
-    logger.info("run %s (MLflow run %s): rounds %d..%d", ctx.run_id, ctx.mlflow_run_id, first, config.n_rounds)
+    logger.info("run %s (MLflow run %s): rounds %d..%d, %d collector(s)", ctx.run_id, ctx.mlflow_run_id, first,
+                config.n_rounds, config.collectors)
     client = ctx.mlflow
     last: dict[str, float] = {}
     started = time.time()
+    collected = None
+    tracking_s = 0.0
     for r in range(first, config.n_rounds + 1):
-        metrics = run_round(ctx, r)
+        round_started = time.perf_counter()
+        metrics, collected = run_round(ctx, r, collected)
         metrics["wall_seconds"] = time.time() - started
+        metrics["time_round_s"] = time.perf_counter() - round_started
+        if tracking_s:
+            metrics["time_tracking_prev_s"] = tracking_s  # the previous round's logging and state write
+        tracked = time.perf_counter()
         log_metrics(client, ctx.mlflow_run_id, metrics, step=int(metrics["env_steps"]))
         state = ctx.store.read_state() or {}
         state["completed_rounds"] = r
         ctx.store.write_state(state)
+        tracking_s = time.perf_counter() - tracked
         last.update(metrics)
         report_progress(ctx.run_id, r, config.n_rounds, last)
     summary = final_summary(ctx)

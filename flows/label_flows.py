@@ -28,7 +28,7 @@ def launch_label_batch(run_id: str, data_dir: str = "./gear-data", n_pairs: int 
     if n_pairs <= 0:
         raise ValueError(f"n_pairs must be a positive number of comparisons, got {n_pairs}")
     ctx = load_run_context(data_dir, run_id, s3_endpoint_url)
-    shards = ctx.store.shard_ids()
+    shards = ctx.store.shard_rounds()
     if not shards:
         raise ValueError(f"run {run_id!r} has no trajectory shards yet: nothing to ask about")
     pairs = comparison_pairs(ctx, shards[-1], n_pairs)
@@ -44,7 +44,7 @@ def launch_label_batch(run_id: str, data_dir: str = "./gear-data", n_pairs: int 
 def harvest_labels_flow(run_id: str, data_dir: str = "./gear-data", s3_endpoint_url: str | None = None) -> dict:
     """Harvest once and log what the run's labels look like now."""
     ctx = load_run_context(data_dir, run_id, s3_endpoint_url)
-    shards = ctx.store.shard_ids()
+    shards = ctx.store.shard_rounds()
     report = make_label_source(ctx, shards[-1] if shards else 0, for_request=False).harvest(ctx.store)
     metrics = label_metrics(ctx)
     metrics["harvest_new_labels"] = float(report.new_labels)

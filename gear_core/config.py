@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 
 METHODS = ("gear", "huge", "gcsl")
+MAX_COLLECTORS = 999  # shard names carry the collector id in three digits
 LABELERS = ("oracle", "web", "mturk")
 
 
@@ -148,10 +149,17 @@ class RunConfig:
     """One training run.
 
     env / method / labeler: what to train, how (gear, huge, gcsl), with which labels.
-    steps: env-step budget of the run. seed: seeds every generator of the run.
-    round_steps: env steps collected per round (one collect task).
-    warmup_steps: steps that seed the buffer before the first round: the ``demos``
-        first, random actions for the rest.
+    steps: env-step budget of the run, all collectors together. seed: seeds every
+        generator of the run.
+    collectors: robots (or simulated envs) collecting side by side, one learner; each
+        has its own env, seed, reset-free state and episode counter and writes its own
+        shard a round.
+    round_steps: env steps each collector collects per round (one collect task each).
+    warmup_steps: steps each collector takes to seed the buffer before the first
+        round: the ``demos`` first, random actions for the rest.
+    collect_ahead: collection of round r+1 runs while round r trains, acting with the
+        checkpoints of round r-1 (a staleness of one round, recorded in each shard's
+        ``policy_round``); off: each round collects with the previous round's.
     demos: teleoperated trajectories at the start of the warm start, alternating
         forward and backward (GEAR's "a few teleoperated trajectories"); only envs with
         a teleoperation script take them, and each counts in the step budget.
@@ -169,6 +177,7 @@ class RunConfig:
     labeler: str = "oracle"
     steps: int = 30_000
     seed: int = 0
+    collectors: int = 1
     round_steps: int = 1000
     warmup_steps: int = 1000
     demos: int = 0
@@ -178,6 +187,7 @@ class RunConfig:
     eval_every_rounds: int = 5
     eval_episodes: int = 10
     eval_temperature: float = 1.0
+    collect_ahead: bool = False
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     proximity: ProximityConfig = field(default_factory=ProximityConfig)
     density: DensityConfig = field(default_factory=DensityConfig)
@@ -190,6 +200,11 @@ class RunConfig:
             raise ValueError(f"unknown labeler {self.labeler!r}; accepted: {', '.join(LABELERS)}")
         if not isinstance(self.steps, int) or self.steps <= 0:
             raise ValueError(f"steps (the env-step budget) must be a positive integer, got {self.steps!r}")
+        if (not isinstance(self.collectors, int) or isinstance(self.collectors, bool)
+                or not 1 <= self.collectors <= MAX_COLLECTORS):
+            raise ValueError(f"collectors must be an integer from 1 to {MAX_COLLECTORS}, got {self.collectors!r}")
+        if not isinstance(self.collect_ahead, bool):
+            raise ValueError(f"collect_ahead must be true or false, got {self.collect_ahead!r}")
         if self.round_steps <= 0 or self.warmup_steps < 0:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
         if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 0:
@@ -213,7 +228,22 @@ class RunConfig:
 
     @property
     def n_rounds(self) -> int:
-        return -(-max(self.steps - self.warmup_steps, 0) // self.round_steps)
+        n = self.collectors
+        return -(-max(self.steps - n * self.warmup_steps, 0) // (n * self.round_steps))
+
+    def steps_through_round(self, round_index: int) -> int:
+        """Env steps of all collectors once round ``round_index`` is collected (round
+        0: the warm start)."""
+        n = self.collectors
+        warm = n * self.warmup_steps
+        return warm + min(round_index * n * self.round_steps, max(self.steps - warm, 0))
+
+    def collector_steps(self, round_index: int, collector: int) -> int:
+        """Env steps collector ``collector`` takes in round ``round_index`` (the round's
+        steps shared evenly; the last round may be short)."""
+        total = self.steps_through_round(round_index) - (self.steps_through_round(round_index - 1) if round_index else 0)
+        base, extra = divmod(total, self.collectors)
+        return base + (1 if collector < extra else 0)
 
     def with_overrides(self, **kwargs) -> "RunConfig":
         return replace(self, **kwargs)

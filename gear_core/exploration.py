@@ -64,6 +64,15 @@ class ExplorationStats:
     steps_taken: int = 0
     steps_stored: int = 0
 
+    @staticmethod
+    def total(parts: list["ExplorationStats"]) -> "ExplorationStats":
+        """The counts of several collectors' explorations added up."""
+        out = ExplorationStats()
+        for part in parts:
+            for name in out.__dataclass_fields__:
+                setattr(out, name, getattr(out, name) + getattr(part, name))
+        return out
+
     def as_metrics(self) -> dict[str, float]:
         def ratio(a, b):
             return float(a / b) if b else float("nan")

@@ -17,6 +17,7 @@ from gear_core.config import NetworkConfig, PolicyConfig, ProximityConfig
 from gear_core.density import TabularDensity
 from gear_core.policy import GoalPolicy
 from gear_core.proximity import ProximityModel
+from infra.shards import ShardKey
 
 
 def _to_bytes(obj: dict) -> bytes:
@@ -96,14 +97,18 @@ def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
     return model, ck
 
 
-def density_to_bytes(density: TabularDensity, counted_shards: list[int]) -> bytes:
+def density_to_bytes(density: TabularDensity, counted_shards: list[ShardKey]) -> bytes:
     arrays = {k: torch.as_tensor(np.asarray(v)) for k, v in density.to_arrays().items()}
-    return _to_bytes({"kind": "density", "arrays": arrays, "counted_shards": list(counted_shards)})
+    counted = [[int(k.round), int(k.collector)] for k in sorted(counted_shards)]
+    return _to_bytes({"kind": "density", "arrays": arrays, "counted_shards": counted})
 
 
-def density_from_bytes(data: bytes) -> tuple[TabularDensity, list[int]]:
+def density_from_bytes(data: bytes) -> tuple[TabularDensity, list[ShardKey]]:
+    """(density, the shards it has counted). Checkpoints from before collectors list
+    bare round numbers: those are collector 0's shards."""
     ck = _from_bytes(data)
     if ck.get("kind") != "density":
         raise ValueError(f"not a density checkpoint (kind={ck.get('kind')!r})")
     arrays = {k: v.numpy() for k, v in ck["arrays"].items()}
-    return TabularDensity.from_arrays(arrays), list(ck["counted_shards"])
+    counted = [ShardKey(int(x)) if isinstance(x, int) else ShardKey(int(x[0]), int(x[1])) for x in ck["counted_shards"]]
+    return TabularDensity.from_arrays(arrays), counted

@@ -2,15 +2,20 @@
 
 Layout under the store root (the same on disk and on S3)::
 
-    runs/<run_id>/trajectories/shard-000000.parquet   one row a env step (immutable)
+    runs/<run_id>/trajectories/shard-000007-c001.parquet  round 7 of collector 1: one row a
+                                                      env step (immutable)
     runs/<run_id>/requests/<request_id>.parquet       comparison pairs waiting for answers
     runs/<run_id>/labels/<source>-<batch>.parquet     answered comparisons (immutable)
     runs/<run_id>/checkpoints/<kind>-000010.pt        model checkpoints (round 10)
     runs/<run_id>/run.json                            the run's resumable state
 
-A shard is visible only once complete (the store writes objects whole), so a crash
-never leaves half a shard; a shard id is never written twice (writing an existing id
-is refused), so nothing is read twice. Labels are deduplicated by ``label_id`` on read,
+A shard is keyed (round, collector): each collector (robot) of a run writes one shard a
+round. Runs stored before collectors existed have ``shard-000007.parquet`` names: they
+read as collector 0 of that round, so old runs load and resume unchanged. A shard is
+visible only once complete (the store writes objects whole), so a crash never leaves
+half a shard; a shard key is never written twice (writing an existing key is refused),
+so nothing is read twice. Shards are immutable, so a process keeps the ones it has read
+(``ImmutableCache``) and reads each at most once. Labels are deduplicated by ``label_id`` on read,
 which makes ingestion idempotent (an MTurk label id is ``<assignment id>:<question id>``).
 """
 
@@ -19,6 +24,9 @@ from __future__ import annotations
 import io
 import json
 import re
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -33,6 +41,52 @@ LABEL_COLUMNS = (
     "source", "annotator", "hit_id", "assignment_id", "created_at",
 )
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
+_SHARD_RE = re.compile(r"shard-(\d+)(?:-c(\d+))?\.parquet$")
+
+
+@dataclass(frozen=True, order=True)
+class ShardKey:
+    """One trajectory shard: what ``collector`` collected in round ``round``."""
+
+    round: int
+    collector: int = 0
+
+    def __str__(self) -> str:
+        return f"round {self.round} collector {self.collector}"
+
+
+class ImmutableCache:
+    """Frames of immutable objects (shards, label shards) this process has read, by
+    store and key, up to ``max_bytes`` (least recently used out first). A long run
+    reads each shard once instead of every round; thread-safe."""
+
+    def __init__(self, max_bytes: int = 1 << 30) -> None:
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[tuple[str, str], tuple[pd.DataFrame, int]] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, store_url: str, key: str) -> pd.DataFrame | None:
+        with self._lock:
+            item = self._items.get((store_url, key))
+            if item is None:
+                return None
+            self._items.move_to_end((store_url, key))
+            return item[0]
+
+    def put(self, store_url: str, key: str, df: pd.DataFrame) -> None:
+        size = int(df.memory_usage(index=False, deep=False).sum())
+        with self._lock:
+            if (store_url, key) in self._items or size > self.max_bytes:
+                return
+            self._items[(store_url, key)] = (df, size)
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, (_, old) = self._items.popitem(last=False)
+                self._bytes -= old
+
+
+SHARD_CACHE = ImmutableCache()
 
 
 def _check_name(kind: str, value: str) -> str:
@@ -64,6 +118,7 @@ class RunStore:
         self.base = f"runs/{run_id}"
         self._seen_label_keys: set[str] = set()  # label shards already read (shards are immutable)
         self._known_label_ids: set[str] = set()  # the ids in them
+        self._shard_paths: dict[ShardKey, str] = {}  # shard key -> its path, as found so far
 
     # ---- run state ----------------------------------------------------------------
     def read_state(self) -> dict | None:
@@ -76,32 +131,56 @@ class RunStore:
         self.store.put_bytes(f"{self.base}/run.json", json.dumps(state, indent=2, sort_keys=True).encode())
 
     # ---- trajectory shards -----------------------------------------------------------
-    def shard_key(self, shard_id: int) -> str:
-        return f"{self.base}/trajectories/shard-{int(shard_id):06d}.parquet"
+    def shard_key(self, key: ShardKey) -> str:
+        """Where shard ``key`` is (its legacy name if the run has one for it)."""
+        return self._shard_paths.get(key) or self._new_shard_path(key)
 
-    def shard_ids(self) -> list[int]:
-        ids = []
-        for key in self.store.list(f"{self.base}/trajectories/"):
-            m = re.search(r"shard-(\d+)\.parquet$", key)
+    def _new_shard_path(self, key: ShardKey) -> str:
+        return f"{self.base}/trajectories/shard-{int(key.round):06d}-c{int(key.collector):03d}.parquet"
+
+    def shards(self) -> list[ShardKey]:
+        """Every stored shard, by (round, collector)."""
+        found: dict[ShardKey, str] = {}
+        for path in self.store.list(f"{self.base}/trajectories/"):
+            m = _SHARD_RE.search(path)
             if m:
-                ids.append(int(m.group(1)))
-        return sorted(ids)
+                found[ShardKey(int(m.group(1)), int(m.group(2) or 0))] = path
+        self._shard_paths.update(found)
+        return sorted(found)
 
-    def write_shard(self, shard_id: int, df: pd.DataFrame) -> str:
-        key = self.shard_key(shard_id)
-        if self.store.exists(key):
-            raise FileExistsError(f"shard {shard_id} of run {self.run_id} exists already; shards are immutable")
-        self.store.put_bytes(key, df_to_parquet_bytes(df))
-        return key
+    def shard_rounds(self) -> list[int]:
+        """The rounds that have at least one shard."""
+        return sorted({k.round for k in self.shards()})
 
-    def read_shard(self, shard_id: int) -> pd.DataFrame:
-        return parquet_bytes_to_df(self.store.get_bytes(self.shard_key(shard_id)))
+    def has_shard(self, key: ShardKey) -> bool:
+        if key in self._shard_paths or self.store.exists(self._new_shard_path(key)):
+            return True
+        return key.collector == 0 and self.store.exists(f"{self.base}/trajectories/shard-{int(key.round):06d}.parquet")
 
-    def read_shards(self, ids: list[int] | None = None) -> pd.DataFrame:
-        ids = self.shard_ids() if ids is None else ids
-        if not ids:
+    def write_shard(self, key: ShardKey, df: pd.DataFrame) -> str:
+        if self.has_shard(key):
+            raise FileExistsError(f"shard {key} of run {self.run_id} exists already; shards are immutable")
+        path = self._new_shard_path(key)
+        self.store.put_bytes(path, df_to_parquet_bytes(df))
+        self._shard_paths[key] = path
+        return path
+
+    def read_shard(self, key: ShardKey) -> pd.DataFrame:
+        """The shard's rows (read once per process; do not change the frame)."""
+        if key not in self._shard_paths and not self.store.exists(self._new_shard_path(key)):
+            self.shards()  # a legacy name, or written by another process since
+        path = self.shard_key(key)
+        df = SHARD_CACHE.get(self.store.url, path)
+        if df is None:
+            df = parquet_bytes_to_df(self.store.get_bytes(path))
+            SHARD_CACHE.put(self.store.url, path, df)
+        return df
+
+    def read_shards(self, keys: list[ShardKey] | None = None) -> pd.DataFrame:
+        keys = self.shards() if keys is None else keys
+        if not keys:
             return pd.DataFrame()
-        return pd.concat([self.read_shard(i) for i in ids], ignore_index=True)
+        return pd.concat([self.read_shard(k) for k in keys], ignore_index=True)
 
     # ---- comparison requests ---------------------------------------------------------
     def write_request(self, request_id: str, pairs: pd.DataFrame) -> str:
@@ -152,8 +231,15 @@ class RunStore:
         keys = self.label_keys()
         if not keys:
             return empty_labels()
-        df = pd.concat([parquet_bytes_to_df(self.store.get_bytes(k)) for k in keys], ignore_index=True)
+        df = pd.concat([self._read_label_shard(k) for k in keys], ignore_index=True)
         return df.drop_duplicates("label_id", keep="first").reset_index(drop=True)
+
+    def _read_label_shard(self, key: str) -> pd.DataFrame:
+        df = SHARD_CACHE.get(self.store.url, key)
+        if df is None:
+            df = parquet_bytes_to_df(self.store.get_bytes(key))
+            SHARD_CACHE.put(self.store.url, key, df)
+        return df
 
     # ---- checkpoints -----------------------------------------------------------------
     def checkpoint_key(self, kind: str, round_index: int) -> str:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from infra.shards import RunStore, state_columns
+from infra.shards import RunStore, ShardKey, state_columns
 
 
 @dataclass(frozen=True)
@@ -22,19 +22,25 @@ class Buffer:
         return len(self.actions)
 
 
-def shard_frame(run_id: str, shard_id: int, out: dict[str, np.ndarray], state_dim: int) -> pd.DataFrame:
-    """One row a stored step; column layout documented in the README."""
+STREAM_STRIDE = 1000  # stream id = round * STREAM_STRIDE + collector (warm-start demos kept apart: round -1)
+
+
+def shard_frame(run_id: str, key: ShardKey, out: dict[str, np.ndarray], state_dim: int,
+                policy_round: int = -1) -> pd.DataFrame:
+    """One row a stored step; column layout documented in the README. ``policy_round``:
+    the round whose checkpoints the collector acted with (-1: none, the warm start)."""
     n = len(out["action"])
     cols: dict[str, object] = {
         "run_id": np.full(n, run_id, dtype=object),
-        "shard_id": np.full(n, shard_id, dtype=np.int64),
+        "shard_id": np.full(n, key.round, dtype=np.int64),
+        "collector": np.full(n, key.collector, dtype=np.int64),
         "episode": out["episode"],
         "step": out["step"],
         "row": np.arange(n, dtype=np.int64),
     }
-    for prefix, key in (("obs", "state"), ("next_obs", "next_state"), ("goal", "goal"), ("subgoal", "subgoal")):
+    for prefix, name_key in (("obs", "state"), ("next_obs", "next_state"), ("goal", "goal"), ("subgoal", "subgoal")):
         for k, name in enumerate(state_columns(prefix, state_dim)):
-            cols[name] = out[key][:, k]
+            cols[name] = out[name_key][:, k]
     cols.update({
         "action": out["action"],
         "direction": out["direction"],
@@ -42,6 +48,7 @@ def shard_frame(run_id: str, shard_id: int, out: dict[str, np.ndarray], state_di
         "teleop": out["teleop"],
         "oracle_distance": out["oracle_distance"],
         "is_success": out["success"],
+        "policy_round": np.full(n, policy_round, dtype=np.int64),
     })
     return pd.DataFrame(cols)
 
@@ -50,16 +57,29 @@ def frame_states(df: pd.DataFrame, prefix: str, state_dim: int) -> np.ndarray:
     return df[state_columns(prefix, state_dim)].to_numpy(dtype=np.float64)
 
 
-def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, max_rows: int = 250_000,
+def frame_collectors(df: pd.DataFrame) -> np.ndarray:
+    """The collector of each row; shards from before collectors existed are collector 0."""
+    if "collector" not in df.columns:
+        return np.zeros(len(df), dtype=np.int64)
+    return df["collector"].fillna(0).to_numpy(dtype=np.int64)
+
+
+def stream_ids(df: pd.DataFrame) -> np.ndarray:
+    """Relabelling stream of each row: one stream per (round, collector), so hindsight
+    goals, density windows and stops never cross from one robot to another."""
+    return df["shard_id"].to_numpy(dtype=np.int64) * STREAM_STRIDE + frame_collectors(df)
+
+
+def load_buffer(store: RunStore, state_dim: int, upto_round: int | None = None, max_rows: int = 250_000,
                 keep_demos: bool = False) -> Buffer:
-    """The most recent shards (up to ``upto_shard``), at most ``max_rows`` rows; with
-    ``keep_demos`` (a run warm-started with demos) the warm start's teleoperated demos
-    always, as a stream of their own once the rest of their shard has aged out (the
-    one case that reads shard 0 again)."""
-    ids = [i for i in store.shard_ids() if upto_shard is None or i <= upto_shard]
+    """The most recent shards of every collector (rounds up to ``upto_round``), at most
+    ``max_rows`` rows; with ``keep_demos`` (a run warm-started with demos) the warm
+    start's teleoperated demos always, as streams of their own once the rest of their
+    shard has aged out."""
+    keys = [k for k in store.shards() if upto_round is None or k.round <= upto_round]
     frames, rows = [], 0
-    for i in reversed(ids):
-        df = store.read_shard(i)
+    for key in reversed(keys):
+        df = store.read_shard(key)
         frames.append(df)
         rows += len(df)
         if rows >= max_rows:
@@ -68,20 +88,31 @@ def load_buffer(store: RunStore, state_dim: int, upto_shard: int | None = None, 
         empty = np.zeros((0, state_dim))
         return Buffer(empty, np.zeros(0, dtype=np.int64), empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
     df = pd.concat(frames[::-1], ignore_index=True).tail(max_rows)
-    shard0_read = len(frames) == len(ids)
-    if keep_demos and (not shard0_read or len(df) < rows):  # some of shard 0 aged out
-        oldest = frames[-1] if shard0_read else store.read_shard(ids[0])
-        demos = oldest[_teleop_mask(oldest)]
-        if len(demos):  # some of the warm start aged out: its demos stay, as their own stream
-            rest = df[~((df["shard_id"] == ids[0]).to_numpy() & _teleop_mask(df))]
-            df = pd.concat([demos.assign(shard_id=-1), rest], ignore_index=True)
+    if keep_demos:
+        df = _with_aged_out_demos(store, df, [k for k in keys if k.round == keys[0].round])
     return Buffer(
         states=frame_states(df, "obs", state_dim),
         actions=df["action"].to_numpy(dtype=np.int64),
         next_states=frame_states(df, "next_obs", state_dim),
-        stream_ids=df["shard_id"].to_numpy(dtype=np.int64),
+        stream_ids=stream_ids(df),
         teleop=_teleop_mask(df),
     )
+
+
+def _with_aged_out_demos(store: RunStore, df: pd.DataFrame, warm_keys: list[ShardKey]) -> pd.DataFrame:
+    """``df`` with the teleoperated rows of each warm-start shard that has (partly)
+    aged out of it put back in front, as a stream of their own (round -1)."""
+    rounds, collectors, teleop = df["shard_id"].to_numpy(), frame_collectors(df), _teleop_mask(df)
+    demo_frames = []
+    for key in warm_keys:
+        full = store.read_shard(key)
+        in_df = (rounds == key.round) & (collectors == key.collector)
+        demos = full[_teleop_mask(full)]
+        if in_df.sum() < len(full) and len(demos):
+            demo_frames.append(demos.assign(shard_id=-1))
+            keep = ~(in_df & teleop)
+            df, rounds, collectors, teleop = df[keep], rounds[keep], collectors[keep], teleop[keep]
+    return pd.concat(demo_frames + [df], ignore_index=True) if demo_frames else df
 
 
 def _teleop_mask(df: pd.DataFrame) -> np.ndarray:

@@ -1,59 +1,75 @@
-"""The ``collect`` task: the robot explores for one round and a shard is written."""
+"""The ``collect`` task: one collector (robot) explores for one round and writes its shard."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from gear_core.exploration import ExplorerCarry, demonstrate, explore
+from gear_core.exploration import ExplorationStats, ExplorerCarry, demonstrate, explore
+from infra.crash_points import crash_point
+from infra.shards import ShardKey
 from tasks.buffer import frame_states, load_buffer, shard_frame
 from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
 
 
 def steps_through_round(ctx: RunContext, round_index: int) -> int:
-    """Env steps taken once round ``round_index`` is collected (round 0: warm start)."""
-    c = ctx.config
-    return c.warmup_steps + min(round_index * c.round_steps, max(c.steps - c.warmup_steps, 0))
+    """Env steps of all collectors once round ``round_index`` is collected (round 0: warm start)."""
+    return ctx.config.steps_through_round(round_index)
 
 
-def round_steps(ctx: RunContext, round_index: int) -> int:
-    return steps_through_round(ctx, round_index) - (steps_through_round(ctx, round_index - 1) if round_index else 0)
+def last_shard_of(ctx: RunContext, collector: int, before_round: int) -> ShardKey | None:
+    """The newest shard ``collector`` wrote before round ``before_round``: its own
+    reset-free state continues from there."""
+    store = ctx.store
+    guess = ShardKey(before_round - 1, collector)
+    if before_round > 0 and store.has_shard(guess):  # the usual case, without listing the store
+        return guess
+    mine = [k for k in store.shards() if k.collector == collector and k.round < before_round]
+    return mine[-1] if mine else None
 
 
 @task(name="collect", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1)
-def collect(ctx: RunContext, round_index: int) -> dict:
-    """Explores ``round_steps`` env steps with the latest checkpoints and writes shard
-    ``round_index`` (round 0: the teleoperated demos, then random steps). Idempotent:
-    a shard already written is not collected again."""
+def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round: int | None = None) -> dict:
+    """Collector ``collector`` explores its share of round ``round_index`` with the
+    checkpoints of round ``policy_round`` (default: the previous round; round 0: the
+    teleoperated demos, then random steps) and writes shard (round, collector).
+    Idempotent: a shard already written is not collected again."""
     store = ctx.store
-    if round_index in store.shard_ids():
-        df = store.read_shard(round_index)
-        return {"shard_id": round_index, "rows": len(df), "skipped": True, "metrics": {}}
+    key = ShardKey(round_index, collector)
+    if store.has_shard(key):
+        df = store.read_shard(key)
+        return {"shard": key, "rows": len(df), "skipped": True}
+    started = time.perf_counter()
+    crash_point("collect.start")
     configure_torch()
     env = ctx.make_env()
     spec = env.spec_
-    rng = np.random.default_rng(ctx.seed_for("collect", round_index))
-    previous = [i for i in store.shard_ids() if i < round_index]
-    if previous:
-        last = store.read_shard(previous[-1]).iloc[-1]
+    c = ctx.config
+    rng = np.random.default_rng(ctx.seed_for("collect", round_index, collector))
+    previous = last_shard_of(ctx, collector, round_index)
+    if previous is not None:
+        last = store.read_shard(previous).iloc[-1]
         state = frame_states(last.to_frame().T, "next_obs", spec.state_dim)[0]
-        env.reset(seed=ctx.seed_for("env", round_index), options={"state": state})
+        env.reset(seed=ctx.seed_for("env", round_index, collector), options={"state": state})
         carry = ExplorerCarry(direction=1 - int(last["direction"]), episode=int(last["episode"]) + 1)
     else:
-        env.reset(seed=ctx.config.seed)
+        env.reset(seed=c.seed if collector == 0 else ctx.seed_for("env", 0, collector))
         carry = ExplorerCarry()
-    n = round_steps(ctx, round_index)
-    c = ctx.config
+    n = c.collector_steps(round_index, collector)
     if round_index == 0:
         policy = proximity = density = None
         candidates = None
+        acted_with = -1
     else:
-        policy = load_latest_policy(ctx, upto_round=round_index - 1)
-        proximity = load_latest_proximity(ctx, upto_round=round_index - 1) if c.uses_labels else None
-        density = load_latest_density(ctx, upto_round=round_index - 1) if c.uses_density else None
-        candidates = load_buffer(store, spec.state_dim, upto_shard=round_index - 1, keep_demos=c.demos > 0).next_states
+        acted_with = round_index - 1 if policy_round is None else policy_round
+        policy = load_latest_policy(ctx, upto_round=acted_with)
+        proximity = load_latest_proximity(ctx, upto_round=acted_with) if c.uses_labels else None
+        density = load_latest_density(ctx, upto_round=acted_with) if c.uses_density else None
+        candidates = load_buffer(store, spec.state_dim, upto_round=acted_with, keep_demos=c.demos > 0).next_states
     demo, demo_metrics = None, {}
     if round_index == 0 and c.demos:
         demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)
@@ -68,6 +84,21 @@ def collect(ctx: RunContext, round_index: int) -> dict:
                                 c.exploration, rng, carry)
     if demo is not None:
         out = {k: np.concatenate([demo[k], out[k]]) for k in out}
-    store.write_shard(round_index, shard_frame(store.run_id, round_index, out, spec.state_dim))
-    metrics = (stats.as_metrics() if stats.steps_taken else {}) | demo_metrics
-    return {"shard_id": round_index, "rows": len(out["action"]), "skipped": False, "metrics": metrics}
+    crash_point("collect.before_shard")
+    store.write_shard(key, shard_frame(store.run_id, key, out, spec.state_dim, policy_round=acted_with))
+    crash_point("collect.after_shard")
+    return {"shard": key, "rows": len(out["action"]), "skipped": False, "stats": stats, "demo_metrics": demo_metrics,
+            "seconds": time.perf_counter() - started}
+
+
+def collection_metrics(results: list[dict]) -> dict[str, float]:
+    """A round's collection metrics over all its collectors (counts added, then ratios)."""
+    done = [r for r in results if not r["skipped"]]
+    stats = ExplorationStats.total([r["stats"] for r in done])
+    metrics = stats.as_metrics() if stats.steps_taken else {}
+    for r in done:
+        for k, v in r["demo_metrics"].items():
+            metrics[k] = metrics.get(k, 0.0) + v
+    if done:
+        metrics["time_collect_s"] = max(r["seconds"] for r in done)
+    return metrics

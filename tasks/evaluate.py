@@ -3,6 +3,8 @@ commanding the task goal (EARL protocol), log the result and the checkpoints to 
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
@@ -19,6 +21,7 @@ MAX_VIDEO_FRAMES = 60  # MuJoCo renders cost up to 0.3 s a frame: a video shows 
 
 @task(name="evaluate", cache_policy=NO_CACHE, retries=1)
 def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: bool = True) -> dict:
+    started = time.perf_counter()
     configure_torch()
     policy = load_latest_policy(ctx, upto_round=round_index)
     if policy is None:
@@ -44,4 +47,5 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
         frames = [env.render_state(traj[i], goal, size=128) for i in keep]
         log_bytes(client, ctx.mlflow_run_id, encode_mp4(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.mp4")
         log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
+    metrics["time_evaluate_s"] = time.perf_counter() - started
     return {"metrics": metrics, "env_steps": env_steps}

@@ -12,7 +12,7 @@ from infra.label_sources import HarvestReport, LabelSource, OracleConfig, Oracle
 from tasks.buffer import frame_states
 from tasks.context import RunContext
 
-RECENT_SHARDS = 5
+RECENT_SHARDS = 5  # rounds
 
 
 def make_label_source(ctx: RunContext, round_index: int, for_request: bool = True) -> LabelSource:
@@ -36,13 +36,16 @@ def make_label_source(ctx: RunContext, round_index: int, for_request: bool = Tru
 
 
 def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.DataFrame:
-    """``n_pairs`` pairs of states from the most recent shards, each with a goal: the
-    forward and the backward goal in turn (one proximity model serves both)."""
+    """``n_pairs`` pairs of states from the shards of the most recent rounds (every
+    collector's), each with a goal: the forward and the backward goal in turn (one
+    proximity model serves both)."""
     store = ctx.store
     env = ctx.make_env()
     d = env.spec_.state_dim
-    ids = [i for i in store.shard_ids() if i <= round_index][-RECENT_SHARDS:]
-    states = np.concatenate([frame_states(store.read_shard(i), "next_obs", d) for i in ids]) if ids else np.zeros((0, d))
+    keys = store.shards()
+    recent = set(sorted({k.round for k in keys if k.round <= round_index})[-RECENT_SHARDS:])
+    keys = [k for k in keys if k.round in recent]
+    states = np.concatenate([frame_states(store.read_shard(k), "next_obs", d) for k in keys]) if keys else np.zeros((0, d))
     if len(states) < 2 or n_pairs == 0:
         return pd.DataFrame(columns=["pair_id", "s_i", "s_j", "goal", "request_id"])
     rng = np.random.default_rng(ctx.seed_for("pairs", round_index))

@@ -22,6 +22,12 @@ def checkpoint_rounds(ctx: RunContext, kind: str) -> list[tuple[int, str]]:
 
 
 def latest_key(ctx: RunContext, kind: str, upto_round: int | None = None) -> tuple[int, str] | None:
+    """The newest checkpoint of ``kind`` up to ``upto_round``: looked up directly when
+    that round has one (the usual case: no listing of a folder that grows every round)."""
+    if upto_round is not None and upto_round >= 0:
+        key = ctx.store.checkpoint_key(kind, upto_round)
+        if ctx.store.store.exists(key):
+            return upto_round, key
     rounds = [(r, k) for r, k in checkpoint_rounds(ctx, kind) if upto_round is None or r <= upto_round]
     return rounds[-1] if rounds else None
 

@@ -7,6 +7,7 @@ exists already is not trained again (idempotent after a crash)."""
 from __future__ import annotations
 
 import copy
+import time
 
 import numpy as np
 import torch
@@ -18,7 +19,7 @@ from gear_core.policy import GoalPolicy, train_policy as gcsl_train
 from gear_core.proximity import ProximityModel, train_proximity as bt_train
 from infra.checkpoints import density_to_bytes, policy_to_bytes, proximity_to_bytes
 from infra.shards import labels_to_arrays
-from tasks.buffer import Buffer, frame_states, load_buffer
+from tasks.buffer import Buffer, frame_states, load_buffer, stream_ids
 from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
 
@@ -37,6 +38,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     key = store.checkpoint_key("policy", round_index)
     if store.store.exists(key):
         return {"skipped": True, "metrics": {}}
+    started = time.perf_counter()
     configure_torch()
     spec = ctx.spec
     policy, ck = load_latest_policy(ctx, upto_round=round_index - 1, with_checkpoint=True, weights="trained")
@@ -49,7 +51,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
         if ck is not None and ck.get("ema") is not None:
             ema.load_state_dict(ck["ema"])
     optimizer = resumed_adam(policy, c.policy.lr, ck)
-    buf: Buffer = load_buffer(store, spec.state_dim, upto_shard=round_index, keep_demos=c.demos > 0)
+    buf: Buffer = load_buffer(store, spec.state_dim, upto_round=round_index, keep_demos=c.demos > 0)
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
     metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng,
@@ -57,6 +59,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0),
                                                ema=ema))
     metrics["buffer_rows"] = float(len(buf))
+    metrics["time_train_policy_s"] = time.perf_counter() - started
     return {"skipped": False, "metrics": metrics}
 
 
@@ -67,6 +70,7 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
     key = store.checkpoint_key("proximity", round_index)
     if store.store.exists(key):
         return {"skipped": True, "metrics": {}}
+    started = time.perf_counter()
     labels = store.read_labels()
     s_i, s_j, goals, y = labels_to_arrays(labels)
     if len(y) == 0:
@@ -83,26 +87,31 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
     store.store.put_bytes(key, proximity_to_bytes(model, optimizer, c.env, c.proximity, ctx.seed_for("proximity-init", 0)))
     metrics["labels_used"] = float(len(labels))
     metrics["labels_unknown"] = float((labels["answer"] == "unknown").sum())
+    metrics["time_train_proximity_s"] = time.perf_counter() - started
     return {"skipped": False, "metrics": metrics}
 
 
 @task(name="train_density", cache_policy=NO_CACHE, retries=1)
 def train_density(ctx: RunContext, round_index: int) -> dict:
-    """Adds the shards not counted yet to the previous tabular density."""
+    """Adds the shards (of every collector) not counted yet to the previous tabular
+    density; each shard is a stream of its own, so no window pair crosses robots."""
     store, c = ctx.store, ctx.config
     key = store.checkpoint_key("density", round_index)
     if store.store.exists(key):
         return {"skipped": True, "metrics": {}}
+    started = time.perf_counter()
     spec = ctx.spec
     density, counted = load_latest_density(ctx, upto_round=round_index - 1, with_counted=True)
     if density is None:
         density, counted = TabularDensity(spec.low, spec.high, c.density.bins or spec.density_bins), []
-    new = [i for i in store.shard_ids() if i <= round_index and i not in set(counted)]
+    done = set(counted)
+    new = [k for k in store.shards() if k.round <= round_index and k not in done]
     added = 0
-    for i in new:
-        df = store.read_shard(i)
+    for k in new:
+        df = store.read_shard(k)
         added += density.add_streams(frame_states(df, "obs", spec.state_dim), frame_states(df, "next_obs", spec.state_dim),
-                                     df["shard_id"].to_numpy(), c.density.window)
+                                     stream_ids(df), c.density.window)
     store.store.put_bytes(key, density_to_bytes(density, sorted(set(counted) | set(new))))
     return {"skipped": False, "metrics": {"density_pairs": float(density.total_pairs),
-                                          "density_cell_pairs": float(len(density.keys)), "density_pairs_added": float(added)}}
+                                          "density_cell_pairs": float(len(density.keys)), "density_pairs_added": float(added),
+                                          "time_train_density_s": time.perf_counter() - started}}

@@ -46,7 +46,7 @@ def tiny_run(prefect_harness, tmp_path_factory):
 def test_shards_are_written_and_readable_with_pandas(tiny_run):
     data_dir, _ = tiny_run
     files = sorted(glob.glob(os.path.join(data_dir, "runs", "tiny", "trajectories", "*.parquet")))
-    assert [os.path.basename(f) for f in files] == [f"shard-{i:06d}.parquet" for i in range(3)]
+    assert [os.path.basename(f) for f in files] == [f"shard-{i:06d}-c000.parquet" for i in range(3)]
     df = pd.concat([pd.read_parquet(f) for f in files])
     assert {"obs_0", "obs_1", "next_obs_0", "action", "goal_0", "subgoal_0", "random_exploration",
             "episode", "step", "direction", "oracle_distance"} <= set(df.columns)
@@ -106,7 +106,7 @@ def test_each_of_the_six_tasks_ran_under_prefect(tiny_run):
 def test_a_stopped_run_resumes_without_losing_or_repeating_anything(prefect_harness, tmp_path):
     data_dir = str(tmp_path)
     first = gear_run_flow(steps=800, seed=1, data_dir=data_dir, run_id="resume-me", overrides=_overrides())
-    shard0 = pd.read_parquet(os.path.join(data_dir, "runs/resume-me/trajectories/shard-000001.parquet"))
+    shard0 = pd.read_parquet(os.path.join(data_dir, "runs/resume-me/trajectories/shard-000001-c000.parquet"))
     second = gear_run_flow(steps=1600, seed=1, data_dir=data_dir, run_id="resume-me", overrides=_overrides())
     assert second["mlflow_run_id"] == first["mlflow_run_id"]
     files = sorted(glob.glob(os.path.join(data_dir, "runs/resume-me/trajectories/*.parquet")))
@@ -200,13 +200,13 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
     assert "proximity_heldout_accuracy" in run.data.metrics and "fraction_candidates_reachable" in run.data.metrics
     videos = [a.path for a in client.list_artifacts(run.info.run_id, "eval_videos")]
     assert len(videos) == 2
-    shard = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000001.parquet"))
+    shard = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000001-c000.parquet"))
     from envs import make_env
 
     d = make_env(env_name).spec_.state_dim
     assert {f"obs_{k}" for k in range(d)} <= set(shard.columns) and f"obs_{d}" not in shard.columns
     if env_name == "pusher":  # the warm start begins with the teleoperated demo, then random steps
-        warm = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000000.parquet"))
+        warm = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000000-c000.parquet"))
         demo = warm[warm["episode"] == 0]
         assert demo["is_success"].iloc[-1] and demo["teleop"].all() and not demo["random_exploration"].any()
         rest = warm[warm["episode"] > 0]

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from infra.blob_store import LocalBlobStore, open_store
-from infra.shards import RunStore, labels_to_arrays
+from infra.shards import RunStore, ShardKey, labels_to_arrays
 from tests.s3_server import s3_store
 
 
@@ -28,13 +28,32 @@ def _labels(ids, answer="i"):
 def test_shards_are_immutable_and_listed_in_order(store):
     run = RunStore(store, "run-1")
     df = pd.DataFrame({"obs_0": np.arange(5.0), "action": np.arange(5)})
-    for i in (2, 0, 1):
-        run.write_shard(i, df.assign(shard_id=i))
-    assert run.shard_ids() == [0, 1, 2]
-    with pytest.raises(FileExistsError, match="shard 1 of run run-1 exists already"):
-        run.write_shard(1, df)
-    pd.testing.assert_frame_equal(run.read_shard(1), df.assign(shard_id=1))
-    assert len(run.read_shards()) == 15
+    for r, c in ((2, 0), (0, 1), (0, 0), (1, 0)):
+        run.write_shard(ShardKey(r, c), df.assign(shard_id=r, collector=c))
+    assert run.shards() == [ShardKey(0, 0), ShardKey(0, 1), ShardKey(1, 0), ShardKey(2, 0)]
+    assert run.shard_rounds() == [0, 1, 2]
+    assert store.list("runs/run-1/trajectories/")[1] == "runs/run-1/trajectories/shard-000000-c001.parquet"
+    with pytest.raises(FileExistsError, match="shard round 1 collector 0 of run run-1 exists already"):
+        run.write_shard(ShardKey(1, 0), df)
+    pd.testing.assert_frame_equal(run.read_shard(ShardKey(0, 1)), df.assign(shard_id=0, collector=1))
+    assert len(run.read_shards()) == 20
+
+
+def test_shards_named_before_collectors_read_as_collector_0(store):
+    """A run stored with the old layout (``shard-000003.parquet``) lists, reads and
+    refuses a second write of those shards as collector 0's."""
+    from infra.shards import df_to_parquet_bytes
+
+    run = RunStore(store, "old-run")
+    df = pd.DataFrame({"obs_0": np.arange(3.0), "shard_id": 3})
+    store.put_bytes("runs/old-run/trajectories/shard-000003.parquet", df_to_parquet_bytes(df))
+    fresh = RunStore(store, "old-run")  # another process: nothing found yet
+    assert fresh.has_shard(ShardKey(3, 0)) and not fresh.has_shard(ShardKey(3, 1))
+    pd.testing.assert_frame_equal(fresh.read_shard(ShardKey(3)), df)
+    with pytest.raises(FileExistsError, match="shard round 3 collector 0 of run old-run exists already"):
+        RunStore(store, "old-run").write_shard(ShardKey(3, 0), df)
+    run.write_shard(ShardKey(4, 0), df.assign(shard_id=4))
+    assert run.shards() == [ShardKey(3, 0), ShardKey(4, 0)]
 
 
 def test_labels_are_ingested_once_per_label_id(store):
@@ -79,11 +98,11 @@ def test_the_buffer_reads_teleop_marks_and_shards_written_before_the_column(tmp_
 
     run = RunStore(LocalBlobStore(tmp_path), "run-1")
     rows = {"obs_0": np.arange(4.0), "next_obs_0": np.arange(1.0, 5.0), "action": np.arange(4)}
-    run.write_shard(0, pd.DataFrame(rows | {"shard_id": 0, "teleop": [True, True, False, False]}))
-    run.write_shard(1, pd.DataFrame(rows | {"shard_id": 1}))  # an older shard: no teleop column
+    run.write_shard(ShardKey(0), pd.DataFrame(rows | {"shard_id": 0, "teleop": [True, True, False, False]}))
+    run.write_shard(ShardKey(1), pd.DataFrame(rows | {"shard_id": 1}))  # an older shard: no teleop column
     buf = load_buffer(run, 1)
     assert buf.teleop.tolist() == [True, True, False, False] + [False] * 4
-    assert buf.stream_ids.tolist() == [0] * 4 + [1] * 4
+    assert buf.stream_ids.tolist() == [0] * 4 + [1000] * 4  # round * 1000 + collector
 
 
 def test_the_warm_start_demos_stay_in_the_buffer_when_their_shard_ages_out(tmp_path):
@@ -92,17 +111,17 @@ def test_the_warm_start_demos_stay_in_the_buffer_when_their_shard_ages_out(tmp_p
     run = RunStore(LocalBlobStore(tmp_path), "run-1")
     for i in range(3):
         n = 10
-        run.write_shard(i, pd.DataFrame({"obs_0": np.arange(n) + 100.0 * i, "next_obs_0": np.arange(1, n + 1) + 100.0 * i,
+        run.write_shard(ShardKey(i), pd.DataFrame({"obs_0": np.arange(n) + 100.0 * i, "next_obs_0": np.arange(1, n + 1) + 100.0 * i,
                                          "action": np.full(n, i), "shard_id": i,
                                          "teleop": [i == 0 and k < 4 for k in range(n)]}))
     buf = load_buffer(run, 1, max_rows=15, keep_demos=True)  # shards 2 and half of 1: shard 0 aged out
     assert buf.teleop.tolist() == [True] * 4 + [False] * 15
-    assert buf.stream_ids.tolist() == [-1] * 4 + [1] * 5 + [2] * 10  # the demos are a stream of their own
+    assert buf.stream_ids.tolist() == [-1000] * 4 + [1000] * 5 + [2000] * 10  # the demos are a stream of their own
     assert buf.states[:4, 0].tolist() == [0.0, 1.0, 2.0, 3.0]
     whole = load_buffer(run, 1, max_rows=100, keep_demos=True)  # nothing aged out: nothing added
     assert len(whole) == 30 and whole.teleop.sum() == 4 and (whole.stream_ids >= 0).all()
     part = load_buffer(run, 1, max_rows=25, keep_demos=True)  # the demo half of shard 0 aged out, its rest kept
-    assert part.teleop.sum() == 4 and len(part) == 29 and part.stream_ids[:4].tolist() == [-1] * 4
+    assert part.teleop.sum() == 4 and len(part) == 29 and part.stream_ids[:4].tolist() == [-1000] * 4
 
 
 def test_a_checkpoint_loads_with_the_layout_it_was_written_with(tmp_path):
@@ -130,3 +149,27 @@ def test_a_checkpoint_loads_with_the_layout_it_was_written_with(tmp_path):
     torch.save(ck, buf)
     with pytest.raises(ValueError, match="a policy checkpoint of env 'pusher' does not fit the network"):
         policy_from_bytes(buf.getvalue())
+
+
+def test_streams_never_cross_collectors_and_relabelled_goals_stay_in_them(tmp_path):
+    """Two collectors' shards of the same rounds: every stream is one (round, collector),
+    and every hindsight pair (t1, t2) lies inside one stream with t2 >= t1."""
+    from gear_core.relabel import hindsight_indices, stream_ends
+    from tasks.buffer import STREAM_STRIDE, load_buffer
+
+    run = RunStore(LocalBlobStore(tmp_path), "run-2c")
+    for r in range(3):
+        for c in range(2):
+            n = 7 + r + 3 * c
+            run.write_shard(ShardKey(r, c), pd.DataFrame({
+                "obs_0": np.arange(n) + 1000.0 * c + 100.0 * r, "next_obs_0": np.arange(1, n + 1) + 1000.0 * c + 100.0 * r,
+                "action": np.full(n, c), "shard_id": r, "collector": c}))
+    buf = load_buffer(run, 1)
+    collector = buf.stream_ids % STREAM_STRIDE
+    assert (collector == (buf.states[:, 0] >= 1000)).all()  # each row's stream names its own collector
+    assert len(np.unique(buf.stream_ids)) == 6
+    ends = stream_ends(buf.stream_ids)
+    t1, t2 = hindsight_indices(ends, 50, 5000, np.random.default_rng(0))
+    assert (t2 >= t1).all() and (buf.stream_ids[t1] == buf.stream_ids[t2]).all()
+    assert (buf.next_states[t2, 0] > buf.states[t1, 0]).all()  # the goal lies after its step, on the same robot
+    assert ((buf.states[t1, 0] >= 1000) == (buf.next_states[t2, 0] >= 1000)).all()
