@@ -127,3 +127,23 @@ deployments:
     parameters:
       run_id: four-rooms-gear-mturk-seed0
       data_dir: s3://my-gear-bucket/gear-data
+
+  # A sweep (flows/sweep.py): one run per (env, method, seed) on the flow's threads, then
+  # results.md/.csv/.json and success_curves.png under <data_dir>/sweeps/<name>/ and in
+  # the MLflow run of experiment gear-sweeps. Running it again trains only what is unfinished.
+  - name: sweep-four-rooms
+    entrypoint: flows/sweep.py:sweep_flow
+    work_pool:
+      name: gear
+      job_variables:
+        env:
+          GEAR_TORCH_THREADS: "1"
+    description: gear, huge and gcsl on Four Rooms, seeds 0-2, 20k env steps each, with a results table and success curves.
+    tags: [gear, four_rooms, sweep]
+    parameters:
+      envs: [four_rooms]
+      methods: [gear, huge, gcsl]
+      seeds: [0, 1, 2]
+      steps: 20000
+      data_dir: ./gear-data
+      name: four-rooms-methods

@@ -13,7 +13,7 @@ import os
 TASK_RUNNERS = ("threads", "dask")
 
 
-def check_dask_address(address: str, timeout_s: float = 10.0) -> None:
+def check_dask_address(address: str, timeout_s: float = 5.0) -> None:
     """Fails with the address named when no Dask scheduler answers there."""
     from distributed import Client
 

@@ -1,7 +1,7 @@
 """Hindsight relabelling (GCSL) as pure functions over arrays.
 
-The buffer is a set of streams: runs of consecutive stored steps (a stream is what the
-robot did without a break; reset-free, that is a whole shard). For step t1 of a stream
+The buffer is a set of streams: runs of consecutive stored steps (a stream is what one
+robot did without a break; reset-free, that is one collector's shard of one round). For step t1 of a stream
 a relabelled goal is the state reached after a later-or-equal step t2 of the same
 stream, at most ``window`` steps on: goal = next_state[t2], t1 <= t2 < t1 + window. The
 action taken at t1 is then a good action for reaching that goal from states[t1].

@@ -218,9 +218,8 @@ class RunStore:
         (a labelling page writes a shard per answer, so re-reading all would be quadratic).
         The set is this object's own, kept up to date in place: read it, do not change it."""
         for key in self.label_keys():
-            if key not in self._seen_label_keys:
-                ids = pq.read_table(io.BytesIO(self.store.get_bytes(key)), columns=["label_id"]).column(0)
-                self._known_label_ids.update(ids.to_pylist())
+            if key not in self._seen_label_keys:  # label shards are immutable: read once per process
+                self._known_label_ids.update(self._read_label_shard(key)["label_id"])
                 self._seen_label_keys.add(key)
         return self._known_label_ids
 

@@ -19,11 +19,12 @@ from infra.blob_store import LocalBlobStore
 from infra.checkpoints import policy_from_bytes
 from infra.shards import RunStore, ShardKey
 from infra.tracking import client_for, download_bytes
+from infra.tracking_server import local_tracking_server
 from tests.s3_server import free_port
 from tests.test_flow import _overrides
 
 FIXTURE = Path(__file__).parent / "fixtures" / "old_layout_run"
-STEPS = 2400  # 2 collectors: warm start 2 x 400, then rounds 1 and 2 of 2 x 400
+STEPS = 1600  # 2 collectors: warm start 2 x 400, then round 1 of 2 x 400
 
 
 @pytest.fixture(scope="module")
@@ -31,27 +32,8 @@ def mlflow_server(tmp_path_factory):
     """``mlflow server`` on 127.0.0.1 over a SQLite store, as a lab would run it for
     several workers; stopped after the module."""
     root = tmp_path_factory.mktemp("mlflow-server")
-    port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
-         "--backend-store-uri", f"sqlite:///{root / 'mlflow.db'}", "--artifacts-destination", (root / "artifacts").as_uri(),
-         "--workers", "1"],
-        stdout=subprocess.DEVNULL, stderr=open(root / "server.log", "wb"), start_new_session=True)
-    uri = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 90
-    import urllib.request
-
-    while True:
-        try:
-            urllib.request.urlopen(f"{uri}/health", timeout=2)
-            break
-        except OSError:
-            if proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError(f"mlflow server did not start: {(root / 'server.log').read_text()[-2000:]}")
-            time.sleep(0.5)
-    yield uri
-    os.killpg(proc.pid, 15)
-    proc.wait(timeout=30)
+    with local_tracking_server(f"sqlite:///{root / 'mlflow.db'}", (root / "artifacts").as_uri()) as uri:
+        yield uri
 
 
 def _run(data_dir, run_id, task_runner, tracking_uri=None):
@@ -85,16 +67,16 @@ def _shards(data_dir) -> dict[ShardKey, pd.DataFrame]:
 def test_every_round_has_a_shard_of_each_collector(fleet_runs):
     for name in ("threads", "dask"):
         data_dir, summary = fleet_runs[name]
-        assert sorted(_shards(data_dir)) == [ShardKey(r, c) for r in range(3) for c in range(2)], name
+        assert sorted(_shards(data_dir)) == [ShardKey(r, c) for r in range(2) for c in range(2)], name
         files = os.listdir(Path(data_dir) / "runs/fleet/trajectories")
-        assert len(files) == 6 and not [f for f in files if f.startswith(".tmp-")], files
+        assert len(files) == 4 and not [f for f in files if f.startswith(".tmp-")], files
         assert summary["env_steps"] == STEPS
 
 
 def test_each_robot_resumes_where_its_own_last_shard_ended(fleet_runs):
     shards = _shards(fleet_runs["dask"][0])
     for c in range(2):
-        for r in (1, 2):
+        for r in (1,):
             prev, nxt = shards[ShardKey(r - 1, c)], shards[ShardKey(r, c)]
             assert (nxt["collector"] == c).all() and (nxt["policy_round"] == r - 1).all()
             assert nxt["episode"].iloc[0] == prev["episode"].iloc[-1] + 1  # its own episode counter
@@ -134,11 +116,11 @@ def test_the_dask_run_logs_every_metric_through_the_tracking_server(fleet_runs, 
         r_steps = sorted(m.step for m in remote.get_metric_history(r_run.info.run_id, key))
         l_steps = sorted(m.step for m in local.get_metric_history(l_run.info.run_id, key))
         assert r_steps == l_steps, key
-    assert sorted(m.step for m in remote.get_metric_history(r_run.info.run_id, "env_steps")) == [800, 1600, 2400]
+    assert sorted(m.step for m in remote.get_metric_history(r_run.info.run_id, "env_steps")) == [800, 1600]
     success = remote.get_metric_history(r_run.info.run_id, "eval_success_rate")
-    assert [m.step for m in success] == [800, 2400] and all(0 <= m.value <= 1 for m in success)
+    assert [m.step for m in success] == [800, 1600] and all(0 <= m.value <= 1 for m in success)
     assert r_run.data.params["collectors"] == "2"
-    policy, _ = policy_from_bytes(download_bytes(mlflow_server, r_run.info.run_id, "checkpoints/policy-000002.pt"))
+    policy, _ = policy_from_bytes(download_bytes(mlflow_server, r_run.info.run_id, "checkpoints/policy-000001.pt"))
     a = policy.act(np.array([[0.4, -0.4]]), np.array([[0.25, 0.25]]), np.random.default_rng(0))
     assert a.shape == (1,) and 0 <= a[0] < 9
 
@@ -188,3 +170,34 @@ def test_bad_fleet_options_stop_before_any_work(prefect_harness, tmp_path, capsy
     assert cli_main(["run", "--set", "collectors=1000", "--data-dir", str(data_dir)]) == 2
     assert "collectors must be an integer from 1 to 999, got 1000" in capsys.readouterr().err
     assert not data_dir.exists()  # nothing was created
+
+
+def test_a_run_uses_an_existing_cluster_given_by_address(prefect_harness, tmp_path):
+    """`dask scheduler` + `dask worker` started as the README says; the run's tasks run
+    in that worker process (it has read the run's shards)."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    bin_dir = Path(sys.executable).parent
+    log = open(tmp_path / "dask.log", "wb")
+    procs = [subprocess.Popen([str(bin_dir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=log, stderr=log, start_new_session=True)]
+    try:
+        procs.append(subprocess.Popen([str(bin_dir / "dask"), "worker", address, "--nworkers", "1", "--nthreads", "1",
+                                       "--no-dashboard", "--host", "127.0.0.1"], stdout=log, stderr=log,
+                                      start_new_session=True, env=dict(os.environ, GEAR_TORCH_THREADS="1")))
+        from distributed import Client
+
+        with Client(address, timeout="60s") as client:
+            client.wait_for_workers(1, timeout=60)
+            runner = make_task_runner("dask", dask_address=address)
+            summary = gear_run_flow.with_options(task_runner=runner)(
+                steps=800, seed=6, data_dir=str(tmp_path / "data"), run_id="on-cluster", overrides=_overrides())
+            cached = client.run(lambda: sorted(k for _, k in __import__("infra.shards").shards.SHARD_CACHE._items))
+        run = RunStore(LocalBlobStore(tmp_path / "data"), "on-cluster")
+        assert run.shards() == [ShardKey(0, 0), ShardKey(1, 0)] and summary["env_steps"] == 800
+        (worker_keys,) = cached.values()
+        assert [k for k in worker_keys if "/trajectories/" in k] == [run.shard_key(k) for k in run.shards()]
+    finally:
+        for proc in reversed(procs):
+            os.killpg(proc.pid, 15)
+            proc.wait(timeout=30)

@@ -1,0 +1,187 @@
+"""Sweeps as flows: 2 envs x 2 methods x 2 seeds on a real Dask LocalCluster (2 worker
+processes), tracked through a local MLflow tracking server; the report (tables,
+success-curve figure, parent MLflow run); a second invocation that only reads back."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from flows.sweep import SWEEP_EXPERIMENT, SWEEP_TAG, sweep_flow, sweep_run_id
+from flows.task_runners import make_task_runner
+from infra.sweep_report import curve_band, success_curve_figure
+from infra.tracking import client_for, default_artifact_root, default_tracking_uri
+from infra.tracking_server import local_tracking_server
+from tests.test_flow import _overrides
+
+ENVS, METHODS, SEEDS, STEPS = ["four_rooms", "locobot"], ["gear", "gcsl"], [0, 1], 300
+NAME = "tiny"
+
+
+def _tiny() -> dict:
+    return _overrides() | {"round_steps": 150, "warmup_steps": 150, "labels_per_round": 20,
+                           "eval_every_rounds": 1, "eval_episodes": 2}
+
+
+def _gear_run_flow_runs() -> int:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+
+    with get_client(sync_client=True) as client:
+        return client.count_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=["gear-run"])))
+
+
+@pytest.fixture(scope="module")
+def sweeps(prefect_harness, tmp_path_factory):
+    """The same sweep invoked twice through one tracking server over the data dir's
+    store, as `gear sweep` runs it; the wall time and gear-run flow runs of each."""
+    data_dir = tmp_path_factory.mktemp("sweep-data")
+    backend = default_tracking_uri(str(data_dir))
+    with local_tracking_server(backend, default_artifact_root(backend)) as uri, pytest.MonkeyPatch.context() as mp:
+        mp.setenv("GEAR_TORCH_THREADS", "1")  # the Dask workers inherit it: 2 runs share the 2 cores
+
+        def invoke():
+            flow_runs, started = _gear_run_flow_runs(), time.perf_counter()
+            summary = sweep_flow.with_options(task_runner=make_task_runner("dask", dask_workers=2))(
+                envs=ENVS, methods=METHODS, seeds=SEEDS, steps=STEPS, data_dir=str(data_dir), tracking_uri=uri,
+                name=NAME, overrides=_tiny())
+            return summary, time.perf_counter() - started, _gear_run_flow_runs() - flow_runs
+
+        first = invoke()
+        client = client_for(uri)
+        env_steps = {r["run_id"]: [(m.step, m.timestamp) for m in client.get_metric_history(r["mlflow_run_id"], "env_steps")]
+                     for r in first[0]["rows"]}
+        second = invoke()
+        yield {"data_dir": data_dir, "uri": uri, "first": first, "second": second, "env_steps_after_first": env_steps}
+
+
+def test_a_sweep_trains_one_run_per_env_method_and_seed(sweeps):
+    summary, _, gear_runs = sweeps["first"]
+    rows = summary["rows"]
+    assert sorted((r["env"], r["method"], r["seed"]) for r in rows) == sorted(
+        (e, m, s) for e in ENVS for m in METHODS for s in SEEDS)
+    assert summary["ran"] == 8 and summary["already_finished"] == 0 and gear_runs == 8
+    client = client_for(sweeps["uri"])
+    for r in rows:
+        assert r["run_id"] == sweep_run_id(NAME, r["env"], r["method"], r["seed"]) and r["ran"]
+        assert 0.0 <= r["final_success"] <= 1.0 and r["final_success"] <= r["best_success"] <= 1.0
+        assert r["env_steps"] == STEPS and r["wall_s"] > 0
+        assert (r["labels"] == 0) if r["method"] == "gcsl" else (r["labels"] > 0), r
+        run = client.get_run(r["mlflow_run_id"])
+        assert run.info.status == "FINISHED" and run.data.tags[SWEEP_TAG] == NAME
+        assert client.get_experiment(run.info.experiment_id).name == f"gear-{r['env']}"
+        curve = summary["curves"][r["env"]][r["method"]][r["seed"]]
+        assert [s for s, _ in curve] == [150, 300] and curve[-1][1] == r["final_success"]
+
+
+def test_the_report_holds_the_tables_and_a_two_panel_figure(sweeps):
+    summary, _, _ = sweeps["first"]
+    report = sweeps["data_dir"] / "sweeps" / NAME
+    assert summary["paths"] == {kind: str(report / f) for kind, f in
+                                [("markdown", "results.md"), ("csv", "results.csv"), ("json", "results.json"),
+                                 ("figure", "success_curves.png")]}
+    markdown = (report / "results.md").read_text()
+    for env in ENVS:
+        for method in METHODS:
+            finals = [r["final_success"] for r in summary["rows"] if (r["env"], r["method"]) == (env, method)]
+            assert f"| {env} | {method} | 0, 1 | {np.mean(finals):.2f} | " in markdown
+    assert len((report / "results.csv").read_text().splitlines()) == 1 + 8
+    stored = json.loads((report / "results.json").read_text())
+    assert len(stored["rows"]) == 8 and len(stored["aggregated"]) == 4
+    image = imread(report / "success_curves.png")
+    height, width = image.shape[:2]
+    assert width > 1.5 * height > 400 and image.shape[2] in (3, 4)  # two panels side by side
+    assert image[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_the_parent_mlflow_run_holds_the_figure_and_the_tables(sweeps):
+    client = client_for(sweeps["uri"])
+    first, second = sweeps["first"][0], sweeps["second"][0]
+    assert first["parent_mlflow_run_id"] == second["parent_mlflow_run_id"]  # found again by its tag
+    experiment = client.get_experiment_by_name(SWEEP_EXPERIMENT)
+    parents = client.search_runs([experiment.experiment_id], filter_string=f"tags.`{SWEEP_TAG}` = '{NAME}'")
+    assert [p.info.run_id for p in parents] == [first["parent_mlflow_run_id"]]
+    assert parents[0].info.status == "FINISHED"
+    artifacts = {a.path for a in client.list_artifacts(first["parent_mlflow_run_id"])}
+    assert {"results.md", "results.csv", "results.json", "success_curves.png"} <= artifacts
+    assert parents[0].data.metrics["runs_already_finished"] == 8 and parents[0].data.metrics["runs_ran"] == 0
+
+
+def test_invoking_the_sweep_again_reads_the_finished_runs_back_without_training(sweeps):
+    (first, first_s, _), (second, second_s, gear_runs) = sweeps["first"], sweeps["second"]
+    assert second["ran"] == 0 and second["already_finished"] == 8 and gear_runs == 0
+    assert not any(r["ran"] for r in second["rows"])
+    strip = lambda rows: sorted(({k: v for k, v in r.items() if k != "ran"} for r in rows), key=lambda r: r["run_id"])  # noqa: E731
+    assert strip(second["rows"]) == strip(first["rows"])
+    client = client_for(sweeps["uri"])
+    for r in second["rows"]:
+        history = [(m.step, m.timestamp) for m in client.get_metric_history(r["mlflow_run_id"], "env_steps")]
+        assert history == sweeps["env_steps_after_first"][r["run_id"]]
+    assert second_s < 0.4 * first_s, (second_s, first_s)
+
+
+def test_a_bad_env_stops_the_sweep_before_anything_is_written(prefect_harness, tmp_path):
+    data_dir = tmp_path / "data"
+    with pytest.raises(ValueError, match="unknown env 'mars'; accepted: "):
+        sweep_flow(envs=["mars"], methods=["gear"], seeds=[0], steps=300, data_dir=str(data_dir))
+    assert not data_dir.exists()
+
+
+def test_bad_sweep_values_are_named(tmp_path):
+    from flows.sweep import plan_sweep
+
+    def plan(**kw):
+        args = dict(envs=["four_rooms"], methods=["gear"], seeds=[0], steps=300, data_dir=str(tmp_path / "d"),
+                    name="ok", overrides=None, steps_per_env=None) | kw
+        return plan_sweep(**args)
+
+    assert [s.run_id for s in plan(seeds=[0, 2])] == ["sweep-ok-four_rooms-gear-s0", "sweep-ok-four_rooms-gear-s2"]
+    for kw, message in [({"methods": ["sarsa"]}, "unknown method 'sarsa'"),
+                        ({"name": "my sweep"}, "sweep name 'my sweep' is not accepted"),
+                        ({"seeds": [1, 1]}, "1 is given twice"), ({"seeds": [-1]}, "seed -1 is not accepted"),
+                        ({"steps": 0}, "steps 0 is not accepted"),
+                        ({"steps_per_env": {"locobot": 100}}, "names 'locobot', which is not one of the sweep's envs"),
+                        ({"overrides": {"policy.nope": 1}}, "unknown config field 'policy.nope'")]:
+        with pytest.raises(ValueError, match=message):
+            plan(**kw)
+    assert not (tmp_path / "d").exists()
+
+
+def test_cli_values_are_checked_before_any_work(tmp_path):
+    import argparse
+
+    from flows.sweep_cli import add_sweep_parser, cmd_sweep
+
+    parser = argparse.ArgumentParser(prog="gear")
+    add_sweep_parser(parser.add_subparsers(dest="command"))
+    data_dir = tmp_path / "data"
+    for argv, message in [(["--envs", "mars"], "unknown env 'mars'"),
+                          (["--steps-per-env", "four_rooms:300"], "--steps-per-env 'four_rooms:300' is not ENV=N"),
+                          (["--set", "policy.lr"], "--set 'policy.lr' is not KEY=VALUE"),
+                          (["--task-runner", "dask", "--max-parallel", "2"], "--max-parallel 2 sets the threads runner")]:
+        with pytest.raises(ValueError, match=message):
+            cmd_sweep(parser.parse_args(["sweep", "--data-dir", str(data_dir), *argv]))
+    assert not data_dir.exists()
+
+
+def test_curve_band_is_the_mean_min_and_max_over_seeds():
+    steps, mean, low, high = curve_band({0: [(100, 0.2), (200, 0.6), (300, 1.0)], 1: [(300, 0.5), (100, 0.4), (200, 0.2)]})
+    assert steps.tolist() == [100, 200, 300]
+    np.testing.assert_allclose(mean, [0.3, 0.4, 0.75])
+    np.testing.assert_allclose(low, [0.2, 0.2, 0.5])
+    np.testing.assert_allclose(high, [0.4, 0.6, 1.0])
+    # unequal steps: the union within the range both cover, each seed interpolated onto it
+    steps, mean, low, high = curve_band({0: [(0, 0.0), (100, 1.0)], 1: [(50, 0.5), (150, 0.5)], 2: []})
+    assert steps.tolist() == [50, 100]
+    np.testing.assert_allclose(low, [0.5, 0.5])
+    np.testing.assert_allclose(high, [0.5, 1.0])
+    np.testing.assert_allclose(mean, [0.5, 0.75])
+
+
+def test_the_figure_has_one_panel_per_env(tmp_path):
+    curves = {env: {"gear": {0: [(0, 0.0), (1000, 1.0)], 1: [(0, 0.2), (1000, 0.8)]}} for env in ("a", "b", "c")}
+    height, width = imread(success_curve_figure(curves, tmp_path / "f.png")).shape[:2]
+    one = imread(success_curve_figure({"a": curves["a"]}, tmp_path / "g.png")).shape[1]
+    assert width > 2.5 * one and height < width / 2.5
