@@ -2,6 +2,7 @@
 
     gear run --env four_rooms --method gear --labeler oracle --steps 30000 --seed 0 --data-dir ./gear-data
     gear run --run-id RUN_ID ...           # resume a run that was stopped
+    gear sweep --envs four_rooms locobot --methods gear gcsl --seeds 0 1 --steps 20000
     gear label serve --run-id RUN_ID       # the local labelling page
     gear envs                               # list the environments
 """
@@ -79,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--collectors", type=_count("--collectors", "collectors (robots collecting side by side)"),
                      default=None, help="robots collecting side by side into one learner (default 1, or the resumed run's)")
     add_task_runner_arguments(run)
+
+    from flows.sweep_cli import add_sweep_parser
+
+    add_sweep_parser(sub)
 
     sub.add_parser("envs", help="list the environments")
 
@@ -176,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(args)
         if args.command == "envs":
             return cmd_envs(args)
+        if args.command == "sweep":
+            from flows.sweep_cli import cmd_sweep
+
+            return cmd_sweep(args)
         if args.command == "label" and args.label_command == "serve":
             return cmd_label_serve(args)
     except (ValueError, FileExistsError) as exc:

@@ -13,7 +13,8 @@ lands in (a Dask worker, or a thread of the flow's process), so the task runner 
 how many runs train at once: with Dask the number of workers, with threads its
 ``max_workers``. Runs have deterministic ids (``sweep-<name>-<env>-<method>-s<seed>``),
 so invoking the same sweep again resumes the runs that did not finish and only reads
-back the ones that did. Labels come from the oracle.
+back the ones that did (in the flow's own process: a sweep whose runs are all finished
+starts no Dask worker). Labels come from the oracle.
 """
 
 from __future__ import annotations
@@ -108,8 +109,8 @@ def _positive_steps(what: str, value) -> int:
 def plan_sweep(envs: list[str], methods: list[str], seeds: list[int], steps: int, data_dir: str, name: str,
                overrides: dict | None, steps_per_env: dict[str, int] | None) -> list[SweepRunSpec]:
     """The sweep's runs, every (env, method) checked with ``build_config`` first; raises
-    ValueError naming the first bad value. Touches nothing (the tracking URI is filled
-    in later)."""
+    ValueError naming the first bad value. Touches nothing (``prepare_sweep`` resolves
+    the data dir, the flow fills in the tracking URI)."""
     from flows.gear_flow import build_config
 
     if not isinstance(name, str) or not _NAME_RE.match(name):
@@ -227,6 +228,25 @@ def sweep_run(spec: SweepRunSpec) -> dict:
     return read_run_result(client, spec, mlflow_run_id, ran)
 
 
+def run_sweep_tasks(store: BlobStore, specs: list[SweepRunSpec]) -> list[dict]:
+    """Each run's ``sweep_run`` result, in ``specs`` order. The runs to train are
+    submitted to the flow's task runner; the runs already finished are read back by a
+    ``sweep_run`` called in the flow's own process (no worker needed: a sweep whose runs
+    are all finished starts no Dask cluster). Once all have ended, raises RuntimeError
+    naming the runs that failed (the others are stored)."""
+    finished = {s.run_id for s in specs if run_is_finished(RunStore(store, s.run_id).read_state(), s.steps)}
+    futures = {s.run_id: sweep_run.submit(s) for s in specs if s.run_id not in finished}
+    states = {s.run_id: sweep_run(s, return_state=True) for s in specs if s.run_id in finished}
+    wait(list(futures.values()))
+    states.update({run_id: future.state for run_id, future in futures.items()})
+    failed = [(run_id, state) for run_id, state in states.items() if not state.is_completed()]
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(specs)} sweep runs failed ("
+                           + "; ".join(f"{run_id}: {state.message}" for run_id, state in failed)
+                           + "); the others are stored: invoke the sweep again to resume the failed ones")
+    return [futures[s.run_id].result() if s.run_id in futures else states[s.run_id].result() for s in specs]
+
+
 def parent_run(client, tracking_uri: str, name: str, tags: dict[str, str]) -> str:
     """The sweep's MLflow run in experiment ``gear-sweeps`` (found by its tag
     ``gear.sweep=<name>``, or created), marked running, with ``tags`` set."""
@@ -284,7 +304,10 @@ def sweep_flow(envs: list[str], methods: list[str], seeds: list[int], steps: int
 
     Every value is checked before any work (a bad env, method, seed, step budget, name
     or override raises ValueError naming it), and so are the runs a previous invocation
-    stored. Runs already finished are not trained again; the others start or resume.
+    stored. Runs already finished are not trained again (and are read back in the
+    flow's process, see ``run_sweep_tasks``); the others start or resume, as many at
+    once as the task runner takes: Dask's workers, or the threads' ``max_workers``
+    (default one per core).
 
     ``tracking_uri`` None: a local MLflow tracking server over ``<data_dir>/mlflow.db``
     (artifacts in ``<data_dir>/mlartifacts``) runs for the flow's duration, the single
@@ -301,19 +324,14 @@ def sweep_flow(envs: list[str], methods: list[str], seeds: list[int], steps: int
     store, specs = prepare_sweep(envs, methods, seeds, steps, data_dir, name, overrides, steps_per_env)
     with sweep_tracking(specs[0].data_dir, tracking_uri) as uri:
         logger.info("sweep %s: %d runs, tracking %s", name, len(specs), uri)
-        futures = [sweep_run.submit(replace(s, tracking_uri=uri)) for s in specs]
-        wait(futures)
-        failed = [(s.run_id, f.state) for s, f in zip(specs, futures) if not f.state.is_completed()]
-        if failed:
-            raise RuntimeError(f"{len(failed)} of {len(specs)} sweep runs failed ("
-                               + "; ".join(f"{run_id}: {state.message}" for run_id, state in failed)
-                               + "); the others are stored: invoke the sweep again to resume the failed ones")
-        results = [f.result() for f in futures]
+        client = client_for(uri)
+        for env in dict.fromkeys(s.env for s in specs):  # the runs' experiments, before runs racing to create one
+            ensure_experiment(client, f"gear-{env}", default_artifact_root(uri))
+        results = run_sweep_tasks(store, [replace(s, tracking_uri=uri) for s in specs])
         rows = [r["row"] for r in results]
         curves: dict = {}
         for spec, result in zip(specs, results):
             curves.setdefault(spec.env, {}).setdefault(spec.method, {})[spec.seed] = result["curve"]
-        client = client_for(uri)
         parent = parent_run(client, uri, name, {"gear.sweep.envs": ",".join(envs), "gear.sweep.methods": ",".join(methods),
                                            "gear.sweep.seeds": ",".join(map(str, seeds)), "gear.sweep.steps": str(steps),
                                            "gear.sweep.steps_per_env": str(steps_per_env or {}),

@@ -164,7 +164,7 @@ def success_curve_figure(curves: Mapping[str, Mapping[str, Mapping[object, Curve
                     continue
                 n = sum(1 for c in seed_curves.values() if len(c))
                 ax.plot(steps, mean, marker="o", markersize=3.5, linewidth=1.8, color=colours[method],
-                        label=f"{method} ({n} seed{'s' if n != 1 else ''})")
+                        clip_on=False, zorder=3, label=f"{method} ({n} seed{'s' if n != 1 else ''})")
                 ax.fill_between(steps, low, high, color=colours[method], alpha=0.18, linewidth=0)
             ax.set_title(env)
             ax.set_xlabel("env steps")

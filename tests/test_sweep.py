@@ -122,6 +122,35 @@ def test_invoking_the_sweep_again_reads_the_finished_runs_back_without_training(
     assert second_s < 0.4 * first_s, (second_s, first_s)
 
 
+def _sweep_args(*argv):
+    import argparse
+
+    from flows.sweep_cli import add_sweep_parser
+
+    parser = argparse.ArgumentParser(prog="gear")
+    add_sweep_parser(parser.add_subparsers(dest="command"))
+    return parser.parse_args(["sweep", *argv])
+
+
+def test_gear_sweep_prints_the_table_and_refuses_to_change_a_stored_run(sweeps, capsys):
+    from flows.sweep_cli import cmd_sweep
+
+    same = ["--envs", *ENVS, "--methods", *METHODS, "--seeds", *map(str, SEEDS), "--steps", str(STEPS),
+            "--data-dir", str(sweeps["data_dir"]), "--tracking-uri", sweeps["uri"], "--name", NAME,
+            "--task-runner", "dask", "--dask-workers", "2", "--set", "round_steps=150", "--set", "eval_episodes=2"]
+    assert cmd_sweep(_sweep_args(*same)) == 0
+    out = capsys.readouterr().out
+    for env in ENVS:
+        for method in METHODS:
+            assert f"| {env} | {method} | 0, 1 | " in out
+    assert "0 trained, 8 already finished" in out and str(sweeps["data_dir"] / "sweeps" / NAME / "success_curves.png") in out
+    with pytest.raises(ValueError, match=f"run '{sweep_run_id(NAME, 'four_rooms', 'gear', 0)}' is stored with "
+                                         "eval_episodes=2, not 3; a sweep keeps its runs' config"):
+        cmd_sweep(_sweep_args(*same, "--set", "eval_episodes=3"))
+    with pytest.raises(ValueError, match="is stored with steps=300, more than the sweep's 150"):
+        cmd_sweep(_sweep_args(*same, "--steps", "150"))
+
+
 def test_a_bad_env_stops_the_sweep_before_anything_is_written(prefect_harness, tmp_path):
     data_dir = tmp_path / "data"
     with pytest.raises(ValueError, match="unknown env 'mars'; accepted: "):
@@ -150,19 +179,15 @@ def test_bad_sweep_values_are_named(tmp_path):
 
 
 def test_cli_values_are_checked_before_any_work(tmp_path):
-    import argparse
+    from flows.sweep_cli import cmd_sweep
 
-    from flows.sweep_cli import add_sweep_parser, cmd_sweep
-
-    parser = argparse.ArgumentParser(prog="gear")
-    add_sweep_parser(parser.add_subparsers(dest="command"))
     data_dir = tmp_path / "data"
     for argv, message in [(["--envs", "mars"], "unknown env 'mars'"),
                           (["--steps-per-env", "four_rooms:300"], "--steps-per-env 'four_rooms:300' is not ENV=N"),
                           (["--set", "policy.lr"], "--set 'policy.lr' is not KEY=VALUE"),
                           (["--task-runner", "dask", "--max-parallel", "2"], "--max-parallel 2 sets the threads runner")]:
         with pytest.raises(ValueError, match=message):
-            cmd_sweep(parser.parse_args(["sweep", "--data-dir", str(data_dir), *argv]))
+            cmd_sweep(_sweep_args("--data-dir", str(data_dir), *argv))
     assert not data_dir.exists()
 
 
