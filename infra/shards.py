@@ -169,12 +169,7 @@ class RunStore:
         """The shard's rows (read once per process; do not change the frame)."""
         if key not in self._shard_paths and not self.store.exists(self._new_shard_path(key)):
             self.shards()  # a legacy name, or written by another process since
-        path = self.shard_key(key)
-        df = SHARD_CACHE.get(self.store.url, path)
-        if df is None:
-            df = parquet_bytes_to_df(self.store.get_bytes(path))
-            SHARD_CACHE.put(self.store.url, path, df)
-        return df
+        return self._read_immutable(self.shard_key(key))
 
     def read_shards(self, keys: list[ShardKey] | None = None) -> pd.DataFrame:
         keys = self.shards() if keys is None else keys
@@ -219,7 +214,7 @@ class RunStore:
         The set is this object's own, kept up to date in place: read it, do not change it."""
         for key in self.label_keys():
             if key not in self._seen_label_keys:  # label shards are immutable: read once per process
-                self._known_label_ids.update(self._read_label_shard(key)["label_id"])
+                self._known_label_ids.update(self._read_immutable(key)["label_id"])
                 self._seen_label_keys.add(key)
         return self._known_label_ids
 
@@ -230,10 +225,11 @@ class RunStore:
         keys = self.label_keys()
         if not keys:
             return empty_labels()
-        df = pd.concat([self._read_label_shard(k) for k in keys], ignore_index=True)
+        df = pd.concat([self._read_immutable(k) for k in keys], ignore_index=True)
         return df.drop_duplicates("label_id", keep="first").reset_index(drop=True)
 
-    def _read_label_shard(self, key: str) -> pd.DataFrame:
+    def _read_immutable(self, key: str) -> pd.DataFrame:
+        """A trajectory or label shard's frame, read from the store once per process."""
         df = SHARD_CACHE.get(self.store.url, key)
         if df is None:
             df = parquet_bytes_to_df(self.store.get_bytes(key))
