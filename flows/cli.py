@@ -73,7 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=_positive_int, default=30_000, help="env-step budget")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--data-dir", default="./gear-data", help="folder or s3://bucket/prefix for shards and labels")
-    run.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: sqlite file in the data dir)")
+    run.add_argument("--tracking-uri", default=None,
+                     help="MLflow tracking URI (default: mlflow.db in the data dir; for an s3:// data dir "
+                          "$GEAR_HOME/tracking/<bucket>/<prefix>/mlflow.db, GEAR_HOME defaulting to ~/.local/share/gear; "
+                          "a resumed run uses the store its run.json names)")
+    run.add_argument("--s3-endpoint-url", default=None, metavar="URL",
+                     help="S3 API endpoint for an s3:// data dir (MinIO, a local S3 server; default: AWS, "
+                          "or boto3's AWS_ENDPOINT_URL_S3 variable)")
     run.add_argument("--run-id", default=None, help="resume this run (or name a new one)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. --set policy.updates_per_round=100 (JSON values)")
@@ -119,7 +125,7 @@ def cmd_run(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from flows import progress as progress_events
-    from flows.gear_flow import build_config, gear_run_flow
+    from flows.gear_flow import build_config, check_resumable, gear_run_flow
     from flows.task_runners import make_task_runner
     from infra.blob_store import open_store
 
@@ -129,7 +135,8 @@ def cmd_run(args) -> int:
         overrides["collectors"] = args.collectors
     build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
     runner = make_task_runner(args.task_runner, args.dask_address, args.dask_workers)  # an unreachable cluster fails here
-    open_store(args.data_dir)  # an unusable data dir fails here, with its name
+    open_store(args.data_dir, endpoint_url=args.s3_endpoint_url)  # an unusable data dir fails here, with its name
+    check_resumable(args.data_dir, args.run_id, args.tracking_uri, args.s3_endpoint_url)  # a corrupt file: here
     bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
                    TimeElapsedColumn(), console=console, transient=False)
     task_id = bar.add_task(f"{args.env}/{args.method}", total=args.steps, status="starting Prefect + MLflow")
@@ -147,7 +154,7 @@ def cmd_run(args) -> int:
         with bar:
             summary = gear_run_flow.with_options(task_runner=runner)(env=args.env, method=args.method, labeler=args.labeler, steps=args.steps,
                                     seed=args.seed, data_dir=args.data_dir, tracking_uri=args.tracking_uri,
-                                    run_id=args.run_id, overrides=overrides)
+                                    run_id=args.run_id, overrides=overrides, s3_endpoint_url=args.s3_endpoint_url)
     finally:
         progress_events.remove_listener(on_round)
     print(f"run id:            {summary['run_id']}")
@@ -194,4 +201,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from flows.entry import main as supervised_main  # no process outlives the command
+    sys.exit(supervised_main(cli=main))

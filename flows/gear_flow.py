@@ -11,14 +11,25 @@ One ``collect`` task per collector (robot), each writing shard (r, collector).
 
 Round 0 is the warm start: the teleoperated demos (``demos``) and random exploration
 seed the buffer, then every model is
-trained on it. Progress lives in storage (shards, checkpoints, run.json) and MLflow,
-so killing the flow at any moment and starting it again with the same ``run_id``
-continues the same run: same MLflow run, same step counter, the robot where the last
-shard left it, nothing collected or counted twice.
+trained on it. Progress lives in storage (shards, checkpoints, records, run.json) and
+MLflow, so killing the flow at any moment and starting it again with the same
+``run_id`` continues the same run, exactly once:
+
+* one MLflow run per run id (a start killed before run.json finds its MLflow run by
+  the ``gear.run_id`` tag);
+* a task that finished before the kill is skipped and returns the metrics it recorded,
+  so the round logs what an uninterrupted run logs;
+* a round's metrics are recorded before they are logged, with their timestamp, and
+  logged again only if MLflow lacks them: every (key, step) once;
+* the robot continues where its last shard left it, nothing collected or counted twice.
+
+A resume first reads the files the next rounds need (``tasks.preflight``): a corrupt
+one stops it with a line naming the file, before anything is changed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 import uuid
@@ -29,6 +40,7 @@ from prefect import flow, get_run_logger
 from flows.progress import report_progress
 from gear_core.config import RunConfig
 from infra.blob_store import open_store
+from infra.crash_points import crash_point
 from infra.shards import RunStore
 from infra.tracking import (
     client_for,
@@ -37,6 +49,7 @@ from infra.tracking import (
     ensure_experiment,
     log_bytes,
     log_metrics,
+    logged_at_step,
     start_run,
     ui_command,
 )
@@ -44,6 +57,8 @@ from tasks.collect import collect, collection_metrics, steps_through_round
 from tasks.context import RunContext
 from tasks.evaluate import evaluate
 from tasks.labels import harvest_labels, harvest_metrics, label_metrics, label_request, mturk_hit_ids
+from tasks.preflight import check_run_files
+from tasks.records import record_name
 from tasks.train import train_density, train_policy, train_proximity
 
 
@@ -79,44 +94,86 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     return config
 
 
+def resumed_config(stored: RunConfig, config: RunConfig, run_id: str, overridden: tuple[str, ...]) -> RunConfig:
+    """The stored config of run ``run_id`` with the given step budget; a changed
+    env/method/labeler/seed or ``overridden`` field is refused."""
+    for field in ("env", "method", "labeler", "seed"):
+        if getattr(stored, field) != getattr(config, field):
+            raise ValueError(f"run {run_id!r} exists with {field}={getattr(stored, field)!r}, "
+                             f"not {getattr(config, field)!r}; resume it with the same {field} or pick a new run id")
+    given, kept = config.to_params(), stored.to_params()
+    changed = [k for k in overridden if k != "steps" and given.get(k) != kept.get(k)]
+    if changed:
+        raise ValueError(f"run {run_id!r} exists with " + ", ".join(f"{k}={kept.get(k)}" for k in changed)
+                         + ", not " + ", ".join(f"{given.get(k)}" for k in changed)
+                         + "; a resumed run keeps its config: drop these overrides or pick a new run id")
+    return replace(stored, steps=config.steps)  # a resumed run may be given a larger budget
+
+
+def check_resumable(data_dir: str, run_id: str | None, tracking_uri: str | None = None,
+                    s3_endpoint_url: str | None = None) -> bool:
+    """Whether ``run_id`` exists; if it does, every stored file its resume will read is
+    read (a corrupt one raises ``CorruptFileError`` naming it) and its MLflow run must be
+    in the tracking store. Reads only: nothing is changed."""
+    if not run_id:
+        return False
+    store = open_store(data_dir, endpoint_url=s3_endpoint_url)
+    state = RunStore(store, run_id).read_state()
+    if state is None:
+        return False
+    ctx = RunContext(config=RunConfig.from_dict(state["config"]), data_dir=_ctx_data_dir(store, data_dir), run_id=run_id,
+                     tracking_uri=tracking_uri or state["tracking_uri"], mlflow_run_id=state["mlflow_run_id"],
+                     s3_endpoint_url=s3_endpoint_url)
+    check_run_files(ctx, int(state.get("completed_rounds", -1)))
+    from mlflow.exceptions import MlflowException
+
+    try:
+        ctx.mlflow.get_run(ctx.mlflow_run_id)
+    except MlflowException:
+        raise ValueError(f"the MLflow run {ctx.mlflow_run_id} of run {run_id!r} is not in the tracking store "
+                         f"{ctx.tracking_uri}; resume with --tracking-uri {state['tracking_uri']} "
+                         "(the store run.json names)") from None
+    return True
+
+
+def _ctx_data_dir(store, data_dir: str) -> str:
+    return data_dir if str(data_dir).startswith("s3://") else str(store.url)
+
+
 def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id: str | None,
              s3_endpoint_url: str | None = None, overridden: tuple[str, ...] = ()) -> tuple[RunContext, int]:
-    """A new run, or the existing run ``run_id`` resumed (with its stored config; only
-    the step budget may grow, and an ``overridden`` field that differs from the stored
-    run is refused). Returns (context, first round to do)."""
+    """A new run, or the existing run ``run_id`` resumed (with its stored config and
+    tracking store; only the step budget may grow, and an ``overridden`` field that
+    differs from the stored run is refused). A resume changes nothing until its files
+    have been read (``check_resumable``). Returns (context, first round to do)."""
     store = open_store(data_dir, endpoint_url=s3_endpoint_url)
-    tracking_uri = tracking_uri or default_tracking_uri(data_dir)
-    client = client_for(tracking_uri)
     run_id = run_id or f"{config.env}-{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
     run = RunStore(store, run_id)
     state = run.read_state()
     if state is not None:
-        stored = RunConfig.from_dict(state["config"])
-        for field in ("env", "method", "labeler", "seed"):
-            if getattr(stored, field) != getattr(config, field):
-                raise ValueError(f"run {run_id!r} exists with {field}={getattr(stored, field)!r}, "
-                                 f"not {getattr(config, field)!r}; resume it with the same {field} or pick a new run id")
-        given, kept = config.to_params(), stored.to_params()
-        changed = [k for k in overridden if k != "steps" and given.get(k) != kept.get(k)]
-        if changed:
-            raise ValueError(f"run {run_id!r} exists with " + ", ".join(f"{k}={kept.get(k)}" for k in changed)
-                             + ", not " + ", ".join(f"{given.get(k)}" for k in changed)
-                             + "; a resumed run keeps its config: drop these overrides or pick a new run id")
-        config = replace(stored, steps=config.steps)  # a resumed run may be given a larger budget
+        config = resumed_config(RunConfig.from_dict(state["config"]), config, run_id, overridden)
+        tracking_uri = tracking_uri or state["tracking_uri"]
+        check_resumable(data_dir, run_id, tracking_uri, s3_endpoint_url)
+        client = client_for(tracking_uri)
         mlflow_run_id = state["mlflow_run_id"]
         client.update_run(mlflow_run_id, status="RUNNING")
     else:
+        tracking_uri = tracking_uri or default_tracking_uri(data_dir)
+        client = client_for(tracking_uri)
         experiment_id = ensure_experiment(client, f"gear-{config.env}", default_artifact_root(tracking_uri))
         params = config.to_params() | {"run_id": run_id, "data_dir": str(store.url)}
         mlflow_run_id = start_run(client, experiment_id, run_id, params,
                                   tags={"gear.run_id": run_id, "gear.env": config.env, "gear.method": config.method})
-    run.write_state({"config": config.to_dict(), "mlflow_run_id": mlflow_run_id, "tracking_uri": tracking_uri,
-                     "completed_rounds": (state or {}).get("completed_rounds", -1)})
-    ctx = RunContext(config=config, data_dir=str(store.url) if not data_dir.startswith("s3://") else data_dir,
-                     run_id=run_id, tracking_uri=tracking_uri, mlflow_run_id=mlflow_run_id,
-                     s3_endpoint_url=s3_endpoint_url)
-    first_round = (state or {}).get("completed_rounds", -1) + 1
-    return ctx, first_round
+        crash_point("run.after_create")
+    new_state = dict(state or {}) | {"config": config.to_dict(), "mlflow_run_id": mlflow_run_id,
+                                     "tracking_uri": tracking_uri,
+                                     "completed_rounds": (state or {}).get("completed_rounds", -1)}
+    if new_state != state:
+        run.write_state(new_state)
+    crash_point("run.after_state")
+    ctx = RunContext(config=config, data_dir=_ctx_data_dir(store, data_dir), run_id=run_id, tracking_uri=tracking_uri,
+                     mlflow_run_id=mlflow_run_id, s3_endpoint_url=s3_endpoint_url)
+    return ctx, new_state["completed_rounds"] + 1
 
 
 def load_run_context(data_dir: str, run_id: str, s3_endpoint_url: str | None = None) -> RunContext:
@@ -204,26 +261,55 @@ def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = 
     last: dict[str, float] = {}
     started = time.time()
     collected = None
-    tracking_s = 0.0
-    for r in range(first, config.n_rounds + 1):
-        round_started = time.perf_counter()
-        metrics, collected = run_round(ctx, r, collected)
-        metrics["wall_seconds"] = time.time() - started
-        metrics["time_round_s"] = time.perf_counter() - round_started
-        if tracking_s:
-            metrics["time_tracking_prev_s"] = tracking_s  # the previous round's logging and state write
-        tracked = time.perf_counter()
-        log_metrics(client, ctx.mlflow_run_id, metrics, step=int(metrics["env_steps"]))
-        state = ctx.store.read_state() or {}
-        state["completed_rounds"] = r
-        ctx.store.write_state(state)
-        tracking_s = time.perf_counter() - tracked
-        last.update(metrics)
-        report_progress(ctx.run_id, r, config.n_rounds, last)
-    summary = final_summary(ctx)
-    client.set_terminated(ctx.mlflow_run_id, status="FINISHED")
+    try:
+        for r in range(first, config.n_rounds + 1):
+            record = finish_round(ctx, r, started, collected)
+            collected = record.pop("ahead", None)
+            last.update(record["metrics"])
+            report_progress(ctx.run_id, r, config.n_rounds, last)
+        summary = final_summary(ctx)
+        crash_point("run.before_finish")
+        client.set_terminated(ctx.mlflow_run_id, status="FINISHED")
+    except BaseException as exc:
+        with contextlib.suppress(Exception):  # a run stopped by an error is FAILED, by Ctrl-C KILLED
+            client.set_terminated(ctx.mlflow_run_id, status="FAILED" if isinstance(exc, Exception) else "KILLED")
+        raise
     logger.info("finished: %s", summary)
     return summary
+
+
+def finish_round(ctx: RunContext, r: int, started: float, collected: list | None) -> dict:
+    """Round ``r`` run (unless its record shows it ran before a crash), its metrics
+    logged exactly once and the run state advanced. Returns the round's record (with,
+    under ``ahead``, the next round's collection when ``collect_ahead`` started it)."""
+    store, client = ctx.store, ctx.mlflow
+    name = record_name("round", r)
+    record = store.read_record(name)
+    state = store.read_state() or {}
+    if record is None:
+        round_started = time.perf_counter()
+        metrics, ahead = run_round(ctx, r, collected)
+        metrics["wall_seconds"] = time.time() - started
+        metrics["time_round_s"] = time.perf_counter() - round_started
+        if state.get("last_tracking_s") is not None:
+            metrics["time_tracking_prev_s"] = state["last_tracking_s"]  # the previous round's MLflow logging
+        record = {"step": int(metrics["env_steps"]), "timestamp_ms": int(time.time() * 1000),
+                  "metrics": {k: float(v) for k, v in metrics.items()}}
+        store.write_record(name, record)
+        crash_point("round.after_record")
+        logged = False
+    else:  # the round finished before a crash: its metrics may have reached MLflow too
+        ahead = None
+        logged = logged_at_step(client, ctx.mlflow_run_id, "round", record["step"])
+    tracked = time.perf_counter()
+    if not logged:
+        log_metrics(client, ctx.mlflow_run_id, record["metrics"], step=record["step"], timestamp_ms=record["timestamp_ms"])
+    crash_point("round.after_metrics")
+    state["completed_rounds"] = r
+    state["last_tracking_s"] = time.perf_counter() - tracked
+    store.write_state(state)
+    crash_point("round.after_state")
+    return record | {"ahead": ahead}
 
 
 def final_summary(ctx: RunContext) -> dict:

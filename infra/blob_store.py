@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Protocol
 from urllib.parse import urlparse
 
+from infra.crash_points import crash_point
+
 
 class BlobStore(Protocol):
     url: str
@@ -53,6 +55,7 @@ class LocalBlobStore:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
+            crash_point("store.before_rename")
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):

@@ -18,6 +18,29 @@ from pathlib import Path
 CRASH_AT = "GEAR_CRASH_AT"
 CRASH_ONCE_DIR = "GEAR_CRASH_ONCE_DIR"
 
+# Every point, in the order a run first reaches them (the round's training tasks run
+# side by side, so their order among themselves varies). The crash-point test kills a
+# run at each of them in turn.
+CRASH_POINTS = (
+    "store.before_rename",               # a stored file written to its temporary name, not renamed
+    "mlflow.setup",                      # MLflow's tables built in a temporary file, not linked into place
+    "run.after_create",                  # the MLflow run exists, run.json does not
+    "run.after_state",                   # run.json written, no round started
+    "collect.start",                     # a collect task started
+    "collect.before_shard",              # its record written, its shard not
+    "collect.after_shard",               # the shard renamed into place, the task not returned
+    "label_request.before_record",       # the answers stored (oracle), the request not recorded
+    "harvest_labels.before_record",      # the harvest done, its record not written
+    "train_density.after_checkpoint",    # each training task: checkpoint written, task not returned
+    "train_proximity.after_checkpoint",
+    "train_policy.after_checkpoint",
+    "evaluate.before_record",            # evaluated and artifacts logged, the record not written
+    "round.after_record",                # the round's metrics recorded, not logged
+    "round.after_metrics",               # logged to MLflow, run.json not advanced
+    "round.after_state",                 # run.json advanced
+    "run.before_finish",                 # every round done, the MLflow run not marked FINISHED
+)
+
 
 def crash_point(name: str) -> None:
     wanted = os.environ.get(CRASH_AT)

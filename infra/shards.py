@@ -7,6 +7,11 @@ Layout under the store root (the same on disk and on S3)::
     runs/<run_id>/requests/<request_id>.parquet       comparison pairs waiting for answers
     runs/<run_id>/labels/<source>-<batch>.parquet     answered comparisons (immutable)
     runs/<run_id>/checkpoints/<kind>-000010.pt        model checkpoints (round 10)
+    runs/<run_id>/records/<task>-000010[-c001].json   what a finished task measured (written
+                                                      just before its output, so a task skipped on
+                                                      resume returns the same metrics)
+    runs/<run_id>/records/round-000010.json           a finished round's metrics, as logged to
+                                                      MLflow (logged again only if MLflow lacks them)
     runs/<run_id>/run.json                            the run's resumable state
 
 A shard is keyed (round, collector): each collector (robot) of a run writes one shard a
@@ -34,6 +39,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from infra.blob_store import BlobStore
+from infra.corruption import CorruptFileError, move_aside_hint
 
 LABEL_ANSWERS = ("i", "j", "unknown")
 LABEL_COLUMNS = (
@@ -121,11 +127,23 @@ class RunStore:
         self._shard_paths: dict[ShardKey, str] = {}  # shard key -> its path, as found so far
 
     # ---- run state ----------------------------------------------------------------
+    def path_of(self, key: str) -> str:
+        """Where ``key`` is, as a user would type it (folder path or s3:// URL)."""
+        return f"{self.store.url}/{key}"
+
     def read_state(self) -> dict | None:
         key = f"{self.base}/run.json"
         if not self.store.exists(key):
             return None
-        return json.loads(self.store.get_bytes(key))
+        try:
+            state = json.loads(self.store.get_bytes(key))
+            if not isinstance(state, dict) or not {"config", "mlflow_run_id"} <= set(state):
+                raise ValueError("not a run state (it needs 'config' and 'mlflow_run_id')")
+            return state
+        except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            raise CorruptFileError("run state", self.path_of(key), exc,
+                                   "restore it from a backup (it holds the config, the MLflow run id and the rounds "
+                                   "done), or start the run again under a new run id; nothing was changed") from None
 
     def write_state(self, state: dict) -> None:
         self.store.put_bytes(f"{self.base}/run.json", json.dumps(state, indent=2, sort_keys=True).encode())
@@ -188,7 +206,8 @@ class RunStore:
                 if k.endswith(".parquet")]
 
     def read_request(self, request_id: str) -> pd.DataFrame:
-        return parquet_bytes_to_df(self.store.get_bytes(f"{self.base}/requests/{request_id}.parquet"))
+        key = f"{self.base}/requests/{request_id}.parquet"
+        return self._decode_parquet(key, self.store.get_bytes(key))
 
     # ---- labels ------------------------------------------------------------------------
     def write_labels(self, name: str, labels: pd.DataFrame) -> str | None:
@@ -232,9 +251,35 @@ class RunStore:
         """A trajectory or label shard's frame, read from the store once per process."""
         df = SHARD_CACHE.get(self.store.url, key)
         if df is None:
-            df = parquet_bytes_to_df(self.store.get_bytes(key))
+            df = self._decode_parquet(key, self.store.get_bytes(key))
             SHARD_CACHE.put(self.store.url, key, df)
         return df
+
+    def _decode_parquet(self, key: str, data: bytes) -> pd.DataFrame:
+        try:
+            return parquet_bytes_to_df(data)
+        except (pa.ArrowException, OSError, ValueError) as exc:
+            raise CorruptFileError(_kind_of(key), self.path_of(key), exc, move_aside_hint(self.path_of(key), _consequence_of(key))) from None
+
+    # ---- task and round records ------------------------------------------------------
+    def record_key(self, name: str) -> str:
+        return f"{self.base}/records/{_check_name('record name', name)}.json"
+
+    def write_record(self, name: str, payload: dict) -> None:
+        self.store.put_bytes(self.record_key(name), json.dumps(payload, sort_keys=True).encode())
+
+    def read_record(self, name: str) -> dict | None:
+        key = self.record_key(name)
+        if not self.store.exists(key):
+            return None
+        try:
+            payload = json.loads(self.store.get_bytes(key))
+            if not isinstance(payload, dict):
+                raise ValueError("not a JSON object")
+            return payload
+        except ValueError as exc:
+            raise CorruptFileError("task record", self.path_of(key), exc, move_aside_hint(
+                self.path_of(key), "a round not completed yet runs its task again")) from None
 
     # ---- checkpoints -----------------------------------------------------------------
     def checkpoint_key(self, kind: str, round_index: int) -> str:
@@ -243,6 +288,20 @@ class RunStore:
     def latest_checkpoint_key(self, kind: str) -> str | None:
         keys = [k for k in self.store.list(f"{self.base}/checkpoints/") if k.rsplit("/", 1)[1].startswith(f"{kind}-")]
         return keys[-1] if keys else None
+
+
+def _kind_of(key: str) -> str:
+    folder = key.rsplit("/", 2)[-2]
+    return {"trajectories": "trajectory shard", "labels": "label shard", "requests": "comparison request"}.get(folder, "file")
+
+
+def _consequence_of(key: str) -> str:
+    folder = key.rsplit("/", 2)[-2]
+    return {
+        "trajectories": "the run goes on without that shard's steps (a round not completed yet collects it again)",
+        "labels": "the run goes on without those labels",
+        "requests": "the round's comparisons are asked again if the round is not completed yet",
+    }.get(folder, "the run goes on without it")
 
 
 def empty_labels() -> pd.DataFrame:

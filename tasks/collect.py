@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 
 import numpy as np
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from gear_core.exploration import ExplorationStats, ExplorerCarry, demonstrate, explore
+from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
 from infra.shards import ShardKey
 from tasks.buffer import frame_states, load_buffer, shard_frame
 from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
+from tasks.records import record_name
 
 
 def steps_through_round(ctx: RunContext, round_index: int) -> int:
@@ -32,17 +35,23 @@ def last_shard_of(ctx: RunContext, collector: int, before_round: int) -> ShardKe
     return mine[-1] if mine else None
 
 
-@task(name="collect", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1)
+@task(name="collect", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1, retry_condition_fn=never_retry_corruption)
 def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round: int | None = None) -> dict:
     """Collector ``collector`` explores its share of round ``round_index`` with the
     checkpoints of round ``policy_round`` (default: the previous round; round 0: the
     teleoperated demos, then random steps) and writes shard (round, collector).
-    Idempotent: a shard already written is not collected again."""
+    Idempotent: a shard already written is not collected again; what its collection
+    measured (recorded just before the shard) is returned instead."""
     store = ctx.store
     key = ShardKey(round_index, collector)
+    record = record_name("collect", round_index, collector)
     if store.has_shard(key):
         df = store.read_shard(key)
-        return {"shard": key, "rows": len(df), "skipped": True}
+        done = store.read_record(record)
+        if done is None:  # a shard written before records existed
+            return {"shard": key, "rows": len(df), "skipped": True}
+        return {"shard": key, "rows": len(df), "skipped": True, "stats": ExplorationStats(**done["stats"]),
+                "demo_metrics": done["demo_metrics"], "seconds": done["seconds"]}
     started = time.perf_counter()
     crash_point("collect.start")
     configure_torch()
@@ -84,16 +93,19 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
                                 c.exploration, rng, carry)
     if demo is not None:
         out = {k: np.concatenate([demo[k], out[k]]) for k in out}
+    seconds = time.perf_counter() - started
+    store.write_record(record, {"stats": {k: int(v) for k, v in asdict(stats).items()}, "demo_metrics": demo_metrics, "seconds": seconds})
     crash_point("collect.before_shard")
     store.write_shard(key, shard_frame(store.run_id, key, out, spec.state_dim, policy_round=acted_with))
     crash_point("collect.after_shard")
     return {"shard": key, "rows": len(out["action"]), "skipped": False, "stats": stats, "demo_metrics": demo_metrics,
-            "seconds": time.perf_counter() - started}
+            "seconds": seconds}
 
 
 def collection_metrics(results: list[dict]) -> dict[str, float]:
-    """A round's collection metrics over all its collectors (counts added, then ratios)."""
-    done = [r for r in results if not r["skipped"]]
+    """A round's collection metrics over all its collectors (counts added, then ratios);
+    a collection skipped on resume counts with what it recorded."""
+    done = [r for r in results if "stats" in r]
     stats = ExplorationStats.total([r["stats"] for r in done])
     metrics = stats.as_metrics() if stats.steps_taken else {}
     for r in done:

@@ -10,17 +10,26 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from gear_core.evaluation import evaluate_policy
+from infra.corruption import never_retry_corruption
+from infra.crash_points import crash_point
 from infra.tracking import log_bytes
 from infra.video import encode_mp4, image_strip_png
 from tasks.context import RunContext, configure_torch
 from tasks.models import latest_key, load_latest_policy
+from tasks.records import record_name, write_metrics_record
 
 
 MAX_VIDEO_FRAMES = 60  # MuJoCo renders cost up to 0.3 s a frame: a video shows at most this many
 
 
-@task(name="evaluate", cache_policy=NO_CACHE, retries=1)
+@task(name="evaluate", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: bool = True) -> dict:
+    """Evaluates round ``round_index``'s policy; an evaluation that finished before a
+    crash is not run again (its recorded metrics are returned)."""
+    record = record_name("evaluate", round_index)
+    done = ctx.store.read_record(record) if log_artifacts else None
+    if done is not None:
+        return {"metrics": done["metrics"], "env_steps": env_steps}
     started = time.perf_counter()
     configure_torch()
     policy = load_latest_policy(ctx, upto_round=round_index)
@@ -48,4 +57,7 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
         log_bytes(client, ctx.mlflow_run_id, encode_mp4(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.mp4")
         log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
     metrics["time_evaluate_s"] = time.perf_counter() - started
+    if log_artifacts:  # an evaluation without artifacts is a side calculation, not the round's
+        crash_point("evaluate.before_record")
+        metrics = write_metrics_record(ctx.store, record, metrics)
     return {"metrics": metrics, "env_steps": env_steps}

@@ -8,9 +8,12 @@ import pandas as pd
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from infra.corruption import never_retry_corruption
+from infra.crash_points import crash_point
 from infra.label_sources import HarvestReport, LabelSource, OracleConfig, OracleLabelSource
 from tasks.buffer import frame_states
 from tasks.context import RunContext
+from tasks.records import record_name
 
 RECENT_SHARDS = 5  # rounds
 
@@ -60,7 +63,8 @@ def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.Data
     })
 
 
-@task(name="label_request", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1)
+@task(name="label_request", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1,
+      retry_condition_fn=never_retry_corruption)
 def label_request(ctx: RunContext, round_index: int) -> dict:
     """Queues this round's comparisons with the label source. Idempotent per round."""
     c = ctx.config
@@ -81,25 +85,43 @@ def label_request(ctx: RunContext, round_index: int) -> dict:
         return {"requested": 0, "skipped": True}
     source = make_label_source(ctx, round_index)
     source.request(store, request_id, pairs)
+    crash_point("label_request.before_record")
     # the request is recorded last: a crash before this line makes the retry ask again,
     # and label ids (per pair) keep answers from being counted twice
     store.write_request(request_id, pairs)
     return {"requested": len(pairs), "skipped": False}
 
 
-@task(name="harvest_labels", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=2)
+@task(name="harvest_labels", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=2,
+      retry_condition_fn=never_retry_corruption)
 def harvest_labels(ctx: RunContext, round_index: int) -> dict:
-    """Brings in answers that arrived since the last harvest (none to wait for)."""
+    """Brings in answers that arrived since the last harvest (none to wait for).
+
+    Exactly once per round: the harvest records how many labels the run holds when it
+    is done, and the round's new labels are the growth since the previous round's
+    harvest, so a harvest cut short by a crash and run again still counts every label
+    that came in (the labels themselves are deduplicated by id); a finished harvest is
+    not run again."""
     if not ctx.config.uses_labels:
         return {"new_labels": 0}
-    report: HarvestReport = make_label_source(ctx, round_index, for_request=False).harvest(ctx.store)
-    return {
-        "new_labels": report.new_labels,
+    store = ctx.store
+    done = store.read_record(record_name("harvest_labels", round_index))
+    if done is not None:
+        return done
+    report: HarvestReport = make_label_source(ctx, round_index, for_request=False).harvest(store)
+    crash_point("harvest_labels.before_record")
+    held = int(len(store.known_label_ids()))
+    before = store.read_record(record_name("harvest_labels", round_index - 1)) if round_index > 0 else {"labels_held": 0}
+    out = {
+        "new_labels": held - int(before["labels_held"]) if before and "labels_held" in before else int(report.new_labels),
+        "labels_held": held,
         "annotators": sorted(report.annotators),
-        "accepted_assignments": report.accepted_assignments,
-        "rejected_assignments": report.rejected_assignments,
-        "spent_usd": report.spent_usd,
+        "accepted_assignments": int(report.accepted_assignments),
+        "rejected_assignments": int(report.rejected_assignments),
+        "spent_usd": float(report.spent_usd),
     }
+    store.write_record(record_name("harvest_labels", round_index), out)
+    return out
 
 
 def label_metrics(ctx: RunContext) -> dict[str, float]:

@@ -6,6 +6,7 @@ import re
 
 from gear_core.density import TabularDensity
 from infra.checkpoints import density_from_bytes, policy_from_bytes, proximity_from_bytes
+from infra.corruption import CorruptFileError, move_aside_hint
 from tasks.context import RunContext
 
 _ROUND_RE = re.compile(r"-(\d+)\.pt$")
@@ -32,12 +33,23 @@ def latest_key(ctx: RunContext, kind: str, upto_round: int | None = None) -> tup
     return rounds[-1] if rounds else None
 
 
+def decode_checkpoint(ctx: RunContext, key: str, decode):
+    """``decode(bytes)`` of checkpoint ``key``; undecodable bytes raise a CorruptFileError naming it."""
+    data = ctx.store.store.get_bytes(key)
+    try:
+        return decode(data)
+    except Exception as exc:  # torch.load raises UnpicklingError, RuntimeError, EOFError, ... on garbage
+        path = ctx.store.path_of(key)
+        raise CorruptFileError("checkpoint", path, exc, move_aside_hint(
+            path, "the run goes on from the checkpoint before it (a round not completed yet trains it again)")) from None
+
+
 def load_latest_policy(ctx: RunContext, upto_round: int | None = None, with_checkpoint: bool = False,
                        weights: str = "acting"):
     found = latest_key(ctx, "policy", upto_round)
     if found is None:
         return (None, None) if with_checkpoint else None
-    policy, ck = policy_from_bytes(ctx.store.store.get_bytes(found[1]), ctx.config.policy, weights=weights)
+    policy, ck = decode_checkpoint(ctx, found[1], lambda b: policy_from_bytes(b, ctx.config.policy, weights=weights))
     return (policy, ck) if with_checkpoint else policy
 
 
@@ -45,7 +57,7 @@ def load_latest_proximity(ctx: RunContext, upto_round: int | None = None, with_c
     found = latest_key(ctx, "proximity", upto_round)
     if found is None:
         return (None, None) if with_checkpoint else None
-    model, ck = proximity_from_bytes(ctx.store.store.get_bytes(found[1]))
+    model, ck = decode_checkpoint(ctx, found[1], proximity_from_bytes)
     return (model, ck) if with_checkpoint else model
 
 
@@ -54,5 +66,5 @@ def load_latest_density(ctx: RunContext, upto_round: int | None = None,
     found = latest_key(ctx, "density", upto_round)
     if found is None:
         return (None, []) if with_counted else None
-    density, counted = density_from_bytes(ctx.store.store.get_bytes(found[1]))
+    density, counted = decode_checkpoint(ctx, found[1], density_from_bytes)
     return (density, counted) if with_counted else density

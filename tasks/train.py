@@ -2,7 +2,8 @@
 
 Each warm-starts from the previous round's checkpoint in the store, trains on what the
 store holds now, and writes the checkpoint for this round. A round whose checkpoint
-exists already is not trained again (idempotent after a crash)."""
+exists already is not trained again (idempotent after a crash): it returns the metrics
+recorded when it was trained (``tasks.records``)."""
 
 from __future__ import annotations
 
@@ -18,10 +19,13 @@ from gear_core.density import TabularDensity
 from gear_core.policy import GoalPolicy, train_policy as gcsl_train
 from gear_core.proximity import ProximityModel, train_proximity as bt_train
 from infra.checkpoints import density_to_bytes, policy_to_bytes, proximity_to_bytes
+from infra.corruption import never_retry_corruption
+from infra.crash_points import crash_point
 from infra.shards import labels_to_arrays
 from tasks.buffer import Buffer, frame_states, load_buffer, stream_ids
 from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
+from tasks.records import record_name, recorded_metrics, write_metrics_record
 
 
 def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> torch.optim.Adam:
@@ -32,12 +36,12 @@ def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> 
     return optimizer
 
 
-@task(name="train_policy", cache_policy=NO_CACHE, retries=1)
+@task(name="train_policy", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def train_policy(ctx: RunContext, round_index: int) -> dict:
     store, c = ctx.store, ctx.config
-    key = store.checkpoint_key("policy", round_index)
+    key, record = store.checkpoint_key("policy", round_index), record_name("train_policy", round_index)
     if store.store.exists(key):
-        return {"skipped": True, "metrics": {}}
+        return {"skipped": True, "metrics": recorded_metrics(store, record)}
     started = time.perf_counter()
     configure_torch()
     spec = ctx.spec
@@ -56,20 +60,22 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
     metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng,
                          ema=ema, teleop=buf.teleop)
-    store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0),
-                                               ema=ema))
     metrics["buffer_rows"] = float(len(buf))
     metrics["time_train_policy_s"] = time.perf_counter() - started
+    metrics = write_metrics_record(store, record, metrics)
+    store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0),
+                                               ema=ema))
+    crash_point("train_policy.after_checkpoint")
     return {"skipped": False, "metrics": metrics}
 
 
-@task(name="train_proximity", cache_policy=NO_CACHE, retries=1)
+@task(name="train_proximity", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def train_proximity(ctx: RunContext, round_index: int) -> dict:
     """Bradley-Terry on every label that has arrived so far; never waits for more."""
     store, c = ctx.store, ctx.config
-    key = store.checkpoint_key("proximity", round_index)
+    key, record = store.checkpoint_key("proximity", round_index), record_name("train_proximity", round_index)
     if store.store.exists(key):
-        return {"skipped": True, "metrics": {}}
+        return {"skipped": True, "metrics": recorded_metrics(store, record)}
     started = time.perf_counter()
     labels = store.read_labels()
     s_i, s_j, goals, y = labels_to_arrays(labels)
@@ -84,21 +90,23 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
     torch.manual_seed(ctx.seed_for("proximity-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("proximity", round_index))
     metrics = bt_train(model, optimizer, s_i, s_j, goals, y, c.proximity, rng)
-    store.store.put_bytes(key, proximity_to_bytes(model, optimizer, c.env, c.proximity, ctx.seed_for("proximity-init", 0)))
     metrics["labels_used"] = float(len(labels))
     metrics["labels_unknown"] = float((labels["answer"] == "unknown").sum())
     metrics["time_train_proximity_s"] = time.perf_counter() - started
+    metrics = write_metrics_record(store, record, metrics)
+    store.store.put_bytes(key, proximity_to_bytes(model, optimizer, c.env, c.proximity, ctx.seed_for("proximity-init", 0)))
+    crash_point("train_proximity.after_checkpoint")
     return {"skipped": False, "metrics": metrics}
 
 
-@task(name="train_density", cache_policy=NO_CACHE, retries=1)
+@task(name="train_density", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def train_density(ctx: RunContext, round_index: int) -> dict:
     """Adds the shards (of every collector) not counted yet to the previous tabular
     density; each shard is a stream of its own, so no window pair crosses robots."""
     store, c = ctx.store, ctx.config
-    key = store.checkpoint_key("density", round_index)
+    key, record = store.checkpoint_key("density", round_index), record_name("train_density", round_index)
     if store.store.exists(key):
-        return {"skipped": True, "metrics": {}}
+        return {"skipped": True, "metrics": recorded_metrics(store, record)}
     started = time.perf_counter()
     spec = ctx.spec
     density, counted = load_latest_density(ctx, upto_round=round_index - 1, with_counted=True)
@@ -111,7 +119,9 @@ def train_density(ctx: RunContext, round_index: int) -> dict:
         df = store.read_shard(k)
         added += density.add_streams(frame_states(df, "obs", spec.state_dim), frame_states(df, "next_obs", spec.state_dim),
                                      stream_ids(df), c.density.window)
+    metrics = write_metrics_record(store, record, {
+        "density_pairs": float(density.total_pairs), "density_cell_pairs": float(len(density.keys)),
+        "density_pairs_added": float(added), "time_train_density_s": time.perf_counter() - started})
     store.store.put_bytes(key, density_to_bytes(density, sorted(set(counted) | set(new))))
-    return {"skipped": False, "metrics": {"density_pairs": float(density.total_pairs),
-                                          "density_cell_pairs": float(len(density.keys)), "density_pairs_added": float(added),
-                                          "time_train_density_s": time.perf_counter() - started}}
+    crash_point("train_density.after_checkpoint")
+    return {"skipped": False, "metrics": metrics}
