@@ -12,10 +12,14 @@ export PREFECT_LOGGING_LEVEL ?= WARNING
 
 .PHONY: run test install system-deps bench clean
 
+# torch comes from this machine's disk through pip (uv does not look there); the rest
+# through uv, which resolves and downloads in parallel (26 s against pip's ~5 min here).
+# If uv cannot be had, pip installs the rest.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet torch==2.13.0 2>&1 | grep -v "is ignored: it is neither" || true
-	$(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "is ignored: it is neither" || true
+	$(PY) -m pip install --quiet torch==2.13.0 uv 2>&1 | grep -v "is ignored: it is neither" || true
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/uv pip install --quiet --python $(PY) -e '.[test]' \
+	  || $(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "is ignored: it is neither" || true
 	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3" 
 	touch $(STAMP)
 

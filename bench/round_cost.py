@@ -6,8 +6,8 @@ against the round index, read from a run's MLflow metrics.
 
 Every round logs the wall seconds of its tasks (``time_collect_s``, ``time_train_policy_s``,
 ``time_train_proximity_s``, ``time_train_density_s``, ``time_evaluate_s``) and of the round
-in the flow (``time_round_s``), and the next round logs how long the flow's own tracking
-and state write took (``time_tracking_prev_s``). Orchestration = round wall minus the
+in the flow (``time_round_s``), and the next round logs how long the flow's MLflow logging of the
+previous round took (``time_tracking_prev_s``). Orchestration = round wall minus the
 critical path of its tasks (collect, then the longest training task, then evaluation).
 Prints the median of each per bucket of ``--bucket`` rounds, and the slope of a
 least-squares line through the round wall time against the round index (seconds per 100
