@@ -159,7 +159,8 @@ def cmd_run(args) -> int:
         progress_events.remove_listener(on_round)
     print(f"run id:            {summary['run_id']}")
     print(f"MLflow run id:     {summary['mlflow_run_id']}")
-    print(f"success from rho0: {summary['final_success_rate']:.2f} (at {summary['env_steps']} env steps)")
+    print(f"success from rho0: {summary['final_success_rate']:.2f} (95% interval {summary['final_success_low']:.2f}-"
+          f"{summary['final_success_high']:.2f} over {summary['eval_episodes']} episodes, at {summary['env_steps']} env steps)")
     print(f"labels used:       {summary['labels_used']}")
     print(f"browse the run:    {summary['ui_command']}")
     return 0

@@ -317,11 +317,19 @@ def final_summary(ctx: RunContext) -> dict:
     hist = client.get_metric_history(ctx.mlflow_run_id, "eval_success_rate")
     labels = ctx.store.read_labels()
     final = max(hist, key=lambda m: m.step) if hist else None
+
+    def at_final(key: str) -> float:
+        values = [m.value for m in client.get_metric_history(ctx.mlflow_run_id, key) if final and m.step == final.step]
+        return values[-1] if values else float("nan")
+
     return {
         "run_id": ctx.run_id,
         "mlflow_run_id": ctx.mlflow_run_id,
         "tracking_uri": ctx.tracking_uri,
         "final_success_rate": final.value if final else float("nan"),
+        "final_success_low": at_final("eval_success_low"),
+        "final_success_high": at_final("eval_success_high"),
+        "eval_episodes": ctx.config.eval_episodes,
         "env_steps": final.step if final else 0,
         "labels_used": int(len(labels)),
         "ui_command": ui_command(ctx.tracking_uri),

@@ -7,9 +7,27 @@ side by side so the policy is queried in one batch per step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+Z_95 = 1.959963984540054  # the standard normal's 97.5% quantile: two-sided 95%
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95% by default): unlike the normal
+    approximation it stays inside [0, 1] and is not empty at 0 or n successes
+    (10 of 10 gives [0.72, 1.0])."""
+    if n <= 0:
+        raise ValueError(f"a success rate needs at least one episode, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n={n}], got {successes}")
+    p, z2 = successes / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)  # the bound is exactly 0 (1) there
+    return low, 1.0 if successes == n else min(1.0, centre + half)
 
 
 @dataclass(frozen=True)
@@ -27,9 +45,15 @@ class EvaluationResult:
     def mean_distance(self) -> float:
         return float(self.final_distance.mean())
 
-    def as_metrics(self) -> dict[str, float]:
-        return {"eval_success_rate": self.success_rate, "eval_mean_oracle_distance": self.mean_distance,
-                "eval_mean_steps": float(self.steps.mean())}
+    @property
+    def success_interval(self) -> tuple[float, float]:
+        """The 95% Wilson interval of the success rate."""
+        return wilson_interval(int(self.success.sum()), len(self.success))
+
+    def as_metrics(self, prefix: str = "eval_") -> dict[str, float]:
+        low, high = self.success_interval
+        return {f"{prefix}success_rate": self.success_rate, f"{prefix}success_low": low, f"{prefix}success_high": high,
+                f"{prefix}mean_oracle_distance": self.mean_distance, f"{prefix}mean_steps": float(self.steps.mean())}
 
 
 def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,

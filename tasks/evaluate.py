@@ -42,6 +42,7 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
     if ctx.config.eval_temperature > 0:
         greedy = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng, temperature=0.0)
         metrics["eval_greedy_success_rate"] = greedy.success_rate
+        metrics["eval_greedy_success_low"], metrics["eval_greedy_success_high"] = greedy.success_interval
     if log_artifacts:
         client = ctx.mlflow
         for kind in ("policy", "proximity", "density"):

@@ -329,3 +329,18 @@ def test_a_demo_fraction_of_each_batch_starts_at_a_teleoperated_row():
     assert len(t1) == 200  # no demos: the whole batch uniform
     with pytest.raises(ValueError, match="demo_fraction must be in"):
         PolicyConfig(demo_fraction=1.0)
+
+
+def test_wilson_interval_in_closed_form():
+    from gear_core.evaluation import wilson_interval
+
+    # 9 of 10: centre (0.9 + z^2/20) / (1 + z^2/10), half-width z sqrt(0.009 + z^2/400) / (1 + z^2/10)
+    low, high = wilson_interval(9, 10)
+    assert abs(low - 0.5958) < 1e-4 and abs(high - 0.9821) < 1e-4
+    assert wilson_interval(10, 10) == (pytest.approx(0.7225, abs=1e-4), 1.0)
+    assert wilson_interval(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    low, high = wilson_interval(50, 100)  # 100 episodes: about +-0.1 at 0.5
+    assert high - 0.5 == pytest.approx(0.5 - low) and 0.09 < high - 0.5 < 0.1
+    for bad in [(11, 10), (-1, 10), (0, 0)]:
+        with pytest.raises(ValueError):
+            wilson_interval(*bad)

@@ -244,7 +244,7 @@ def test_a_normal_run_exits_0_prints_its_summary_and_leaves_nothing(gear):
     text = gear.out.read_text()
     for head in ("run id:", "MLflow run id:", "success from rho0:", "labels used:", "browse the run:"):
         assert any(line.startswith(head) for line in text.splitlines()), (head, text)
-    assert "(at 100 env steps)" in text
+    assert "at 100 env steps)" in text and "95% interval" in text
     assert gear.seen(PREFECT_SERVER), "the run did not start Prefect's temporary server: nothing was tested"
     gear.assert_nothing_left()
 
