@@ -10,18 +10,30 @@ export PYOPENGL_PLATFORM ?= egl
 export PREFECT_SERVER_ANALYTICS_ENABLED ?= false
 export PREFECT_LOGGING_LEVEL ?= WARNING
 
-.PHONY: run test install system-deps bench clean
+.PHONY: run test install lock system-deps bench clean
 
-# torch comes from this machine's disk through pip (uv does not look there); the rest
-# through uv, which resolves and downloads in parallel (26 s against pip's ~5 min here).
-# If uv cannot be had, pip installs the rest.
-$(STAMP): pyproject.toml
+# Installs are locked: requirements.lock pins every package (torch as the CPU wheel on
+# this machine's disk, /opt/wheels), so two fresh clones get the same versions. uv installs
+# it (about 30 s here, against pip's ~6 min for the unlocked resolve); `make lock`
+# writes it again after a change of pyproject.toml's dependencies.
+TORCH_WHEEL := /opt/wheels/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl
+UV := $(VENV)/bin/uv
+UV_PIN := uv==0.13.15
+
+$(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet torch==2.13.0 uv 2>&1 | grep -v "is ignored: it is neither" || true
-	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/uv pip install --quiet --python $(PY) -e '.[test]' \
-	  || $(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "is ignored: it is neither" || true
-	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3" 
+	$(PY) -m pip install --quiet $(UV_PIN) 2>&1 | grep -v "is ignored: it is neither" || true
+	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) -r requirements.lock
+	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) --no-deps -e .
+	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3"
 	touch $(STAMP)
+
+lock:
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet $(UV_PIN) 2>&1 | grep -v "is ignored: it is neither" || true
+	printf 'torch @ file://$(TORCH_WHEEL)\n' > $(VENV)/torch-override.txt
+	$(UV) pip compile pyproject.toml --extra test --override $(VENV)/torch-override.txt --python-version 3.11 \
+	  --python-platform x86_64-unknown-linux-gnu --quiet -o requirements.lock
 
 install: $(STAMP)
 
