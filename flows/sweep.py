@@ -189,6 +189,11 @@ def _history(client, mlflow_run_id: str, key: str) -> list[tuple[int, float]]:
     return [(step, value) for step, (_, value) in sorted(by_step.items())]
 
 
+def _at_step(history: list[tuple[int, float]], step: int | None) -> float:
+    """The value at ``step`` (NaN where the run logged none: runs evaluated before intervals were logged)."""
+    return next((v for s, v in history if s == step), float("nan"))
+
+
 def read_run_result(client, spec: SweepRunSpec, mlflow_run_id: str, ran: bool) -> dict:
     """The table row and the success curve of one run, read from MLflow. Wall time is
     the run's rounds, summed (``time_round_s``, over every invocation that trained it)."""
@@ -197,6 +202,8 @@ def read_run_result(client, spec: SweepRunSpec, mlflow_run_id: str, ran: bool) -
     metrics = client.get_run(mlflow_run_id).data.metrics
     row = {"env": spec.env, "method": spec.method, "seed": spec.seed,
            "final_success": curve[-1][1] if curve else float("nan"),
+           **{f"final_success_{end}": _at_step(_history(client, mlflow_run_id, f"eval_success_{end}"),
+                                              curve[-1][0] if curve else None) for end in ("low", "high")},
            "best_success": max(v for _, v in curve) if curve else float("nan"),
            "final_greedy_success": greedy[-1][1] if greedy else float("nan"),
            "labels": int(metrics.get("labels_total", 0)),

@@ -3,7 +3,8 @@
 Pure reporting: rows and curves in, text and PNG out; nothing here runs or tracks.
 
 A row is one run of the sweep (``ROW_FIELDS``): its env, method and seed, the success
-rate from rho_0 at its last checkpoint (``final_success``) and at its best one,
+rate from rho_0 at its last checkpoint (``final_success``, with its 95% Wilson interval
+``final_success_low`` .. ``final_success_high``) and at its best one,
 the greedy success at the last checkpoint, labels used, env steps, wall time, the
 run's id and its MLflow run id, and whether this invocation of the sweep trained it
 (``ran``) or found it finished. A curve is a run's ``eval_success_rate`` as
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROW_FIELDS = ("env", "method", "seed", "final_success", "best_success", "final_greedy_success", "labels",
+ROW_FIELDS = ("env", "method", "seed", "final_success", "final_success_low", "final_success_high", "best_success", "final_greedy_success", "labels",
               "env_steps", "wall_s", "run_id", "mlflow_run_id", "ran")
 AGGREGATE_FIELDS = ("env", "method", "seeds", "mean_final_success", "mean_best_success", "final_success_per_seed",
                     "mean_labels")
@@ -70,10 +71,11 @@ def aggregate_table_markdown(rows: list[dict]) -> str:
 
 def runs_table_markdown(rows: list[dict]) -> str:
     """The table with one line per run."""
-    lines = ["| env | method | seed | final success | best success | labels | env steps | wall s | run id | MLflow run id |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| env | method | seed | final success [95% interval] | best success | labels | env steps | wall s | run id "
+             "| MLflow run id |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['env']} | {r['method']} | {r['seed']} | {_fmt(r['final_success'])} | "
+        interval = f" [{_fmt(r.get('final_success_low'))}, {_fmt(r.get('final_success_high'))}]"
+        lines.append(f"| {r['env']} | {r['method']} | {r['seed']} | {_fmt(r['final_success'])}{interval} | "
                      f"{_fmt(r['best_success'])} | {r['labels']} | {r['env_steps']} | {_fmt(r['wall_s'], 0)} | "
                      f"{r['run_id']} | {r['mlflow_run_id']} |")
     return "\n".join(lines) + "\n"

@@ -67,6 +67,8 @@ def test_a_sweep_trains_one_run_per_env_method_and_seed(sweeps):
     for r in rows:
         assert r["run_id"] == sweep_run_id(NAME, r["env"], r["method"], r["seed"]) and r["ran"]
         assert 0.0 <= r["final_success"] <= 1.0 and r["final_success"] <= r["best_success"] <= 1.0
+        assert r["final_success_low"] <= r["final_success"] <= r["final_success_high"]  # 2 episodes: wide
+        assert r["final_success_high"] - r["final_success_low"] > 0.5
         assert r["env_steps"] == STEPS and r["wall_s"] > 0
         assert (r["labels"] == 0) if r["method"] == "gcsl" else (r["labels"] > 0), r
         run = client.get_run(r["mlflow_run_id"])
