@@ -128,12 +128,14 @@ def cmd_run(args) -> int:
     from flows.gear_flow import build_config, check_resumable, gear_run_flow
     from flows.task_runners import make_task_runner
     from infra.blob_store import open_store
+    from infra.tracking import check_tracking_uri
 
     console = Console(stderr=True)
     overrides = _parse_overrides(args.set)
     if args.collectors is not None:
         overrides["collectors"] = args.collectors
     build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
+    check_tracking_uri(args.tracking_uri)
     runner = make_task_runner(args.task_runner, args.dask_address, args.dask_workers)  # an unreachable cluster fails here
     open_store(args.data_dir, endpoint_url=args.s3_endpoint_url)  # an unusable data dir fails here, with its name
     check_resumable(args.data_dir, args.run_id, args.tracking_uri, args.s3_endpoint_url)  # a corrupt file: here

@@ -37,6 +37,7 @@ from dataclasses import replace
 
 from prefect import flow, get_run_logger
 
+from flows.overrides import apply_overrides
 from flows.progress import report_progress
 from gear_core.config import RunConfig
 from infra.blob_store import open_store
@@ -63,24 +64,14 @@ from tasks.train import train_density, train_policy, train_proximity
 
 
 def build_config(env: str, method: str, labeler: str, steps: int, seed: int, overrides: dict | None) -> RunConfig:
-    """A RunConfig from flow parameters; ``overrides`` sets any other top-level field
-    or a nested one with a dotted key (``{"policy.updates_per_round": 100}``)."""
+    """A RunConfig from flow parameters; ``overrides`` sets any other field, at any
+    depth, with a dotted key (``{"policy.updates_per_round": 100}``,
+    ``{"policy.network.hidden": [64, 64]}``), typed (``flows.overrides``)."""
     from envs import available_envs, env_spec, has_teleop, teleop_envs
 
     if env not in available_envs():
         raise ValueError(f"unknown env {env!r}; accepted: {', '.join(available_envs())}")
-    config = RunConfig(env=env, method=method, labeler=labeler, steps=steps, seed=seed)
-    for key, value in (overrides or {}).items():
-        parts = key.split(".")
-        if len(parts) == 1:
-            if not hasattr(config, key):
-                raise ValueError(f"unknown config field {key!r}")
-            config = replace(config, **{key: value})
-        elif len(parts) == 2 and hasattr(config, parts[0]) and hasattr(getattr(config, parts[0]), parts[1]):
-            sub = getattr(config, parts[0])
-            config = replace(config, **{parts[0]: replace(sub, **{parts[1]: value})})
-        else:
-            raise ValueError(f"unknown config field {key!r}")
+    config = apply_overrides(RunConfig(env=env, method=method, labeler=labeler, steps=steps, seed=seed), overrides)
     state_dim = env_spec(env).state_dim
     if config.demos and not has_teleop(env):
         raise ValueError(f"demos={config.demos}: env {env!r} has no teleoperation script; "
@@ -102,10 +93,18 @@ def resumed_config(stored: RunConfig, config: RunConfig, run_id: str, overridden
             raise ValueError(f"run {run_id!r} exists with {field}={getattr(stored, field)!r}, "
                              f"not {getattr(config, field)!r}; resume it with the same {field} or pick a new run id")
     given, kept = config.to_params(), stored.to_params()
-    changed = [k for k in overridden if k != "steps" and given.get(k) != kept.get(k)]
+
+    def under(params: dict, key: str) -> dict:  # a key names a value or a whole nested config
+        return {k: v for k, v in params.items() if k == key or k.startswith(key + ".")}
+
+    changed = [k for k in overridden if k != "steps" and under(given, k) != under(kept, k)]
     if changed:
-        raise ValueError(f"run {run_id!r} exists with " + ", ".join(f"{k}={kept.get(k)}" for k in changed)
-                         + ", not " + ", ".join(f"{given.get(k)}" for k in changed)
+        def shown(params: dict, key: str) -> str:
+            found = under(params, key)
+            return found.get(key, str(found))
+
+        raise ValueError(f"run {run_id!r} exists with " + ", ".join(f"{k}={shown(kept, k)}" for k in changed)
+                         + ", not " + ", ".join(shown(given, k) for k in changed)
                          + "; a resumed run keeps its config: drop these overrides or pick a new run id")
     return replace(stored, steps=config.steps)  # a resumed run may be given a larger budget
 

@@ -125,6 +125,23 @@ def default_artifact_root(tracking_uri: str) -> str | None:
     return None
 
 
+def check_tracking_uri(tracking_uri: str | None) -> None:
+    """Refuses, in one line, a tracking URI whose scheme MLflow has no store for."""
+    if tracking_uri is None:
+        return
+    scheme = urlparse(str(tracking_uri)).scheme
+    try:
+        from mlflow.tracking._tracking_service.utils import _tracking_store_registry
+
+        known = {k for k in _tracking_store_registry._registry if k}
+    except Exception:  # a private registry: without it, MLflow's own error stands
+        return
+    if scheme and scheme not in known:
+        raise ValueError(f"--tracking-uri {tracking_uri!r}: MLflow has no tracking store for {scheme}://; accepted: "
+                         "sqlite:///PATH, http(s)://HOST:PORT (an MLflow server), postgresql://, mysql://, "
+                         "mssql://, file:///PATH, databricks")
+
+
 def client_for(tracking_uri: str) -> MlflowClient:
     prepare_tracking_store(tracking_uri)
     return MlflowClient(tracking_uri=tracking_uri)

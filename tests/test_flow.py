@@ -137,10 +137,36 @@ def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, c
     assert "demos (teleoperated warm-start trajectories) must be an integer >= 0, got -1" in capsys.readouterr().err
     assert cli_main(["run", "--env", "pusher", "--set", "policy.demo_fraction=0.25", "--data-dir", str(tmp_path)]) == 2
     assert "policy.demo_fraction=0.25 needs demos > 0" in capsys.readouterr().err
+    assert cli_main(["run", "--set", "policy.lr=abc", "--data-dir", str(tmp_path)]) == 2
+    assert "--set policy.lr='abc' is not accepted: policy.lr takes a number" in capsys.readouterr().err
+    assert cli_main(["run", "--set", "policy.network.hidden=[64,-1]", "--data-dir", str(tmp_path)]) == 2
+    assert "NetworkConfig.hidden must be positive widths, got (64, -1)" in capsys.readouterr().err
+    assert cli_main(["run", "--set", "policy.nope=1", "--data-dir", str(tmp_path)]) == 2
+    assert "unknown config field 'policy.nope'; accepted under policy: network, lr, batch_size," in capsys.readouterr().err
+    assert cli_main(["run", "--set", "collectors=true", "--data-dir", str(tmp_path)]) == 2
+    assert "--set collectors=True is not accepted: collectors takes an integer" in capsys.readouterr().err
+    bad_id = tmp_path / "bad-id"
+    assert cli_main(["run", "--run-id", "bad id!", "--data-dir", str(bad_id)]) == 2
+    assert "run id 'bad id!'" in capsys.readouterr().err and not (bad_id / "mlflow.db").exists()
+    assert cli_main(["run", "--tracking-uri", "foo://bar", "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--tracking-uri 'foo://bar': MLflow has no tracking store for foo://" in err and len(err.splitlines()) == 1
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     assert cli_main(["run", "--data-dir", str(blocker / "data")]) == 2
     assert f"data dir {str(blocker / 'data')!r} cannot be created" in capsys.readouterr().err
+
+
+def test_overrides_reach_any_depth_typed():
+    from flows.gear_flow import build_config
+
+    config = build_config("four_rooms", "gear", "oracle", 1000, 0, {
+        "policy.network.hidden": [64, 64], "policy.lr": "1e-3", "proximity.network": {"hidden": [8], "fourier_scale": 0},
+        "collect_ahead": True, "exploration.epsilon": 0})
+    assert config.policy.network.hidden == (64, 64) and config.policy.lr == 0.001
+    assert config.proximity.network.hidden == (8,) and config.proximity.network.fourier_scale == 0
+    assert config.collect_ahead is True and isinstance(config.exploration.epsilon, float)
+    assert config.policy.network.fourier_scale == 40  # the untouched sibling keeps its value
 
 
 def test_resuming_with_another_method_is_refused_and_keeps_the_data(tiny_run, capsys):
