@@ -9,16 +9,18 @@ import cv2
 import numpy as np
 
 
-def encode_mp4(frames: list[np.ndarray], fps: int = 10) -> bytes:
-    """An MP4 (mp4v) of RGB uint8 frames of one size."""
+def encode_webm(frames: list[np.ndarray], fps: int = 10) -> bytes:
+    """A WebM (VP8) video of RGB uint8 frames of one size: the format browsers play, so
+    the MLflow UI shows it (OpenCV's mp4 is MPEG-4 Part 2, ``mp4v``, which Chromium
+    refuses with MEDIA_ERR_SRC_NOT_SUPPORTED, and its wheel has no H.264 encoder)."""
     if not frames:
         raise ValueError("cannot encode a video of no frames")
     h, w = frames[0].shape[:2]
     with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "video.mp4")
-        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        path = os.path.join(tmp, "video.webm")
+        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"VP80"), fps, (w, h))
         if not writer.isOpened():
-            raise RuntimeError("OpenCV could not open an mp4v video writer")
+            raise RuntimeError("OpenCV could not open a VP8 (WebM) video writer")
         for f in frames:
             writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
         writer.release()

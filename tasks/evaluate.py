@@ -13,7 +13,7 @@ from gear_core.evaluation import evaluate_policy
 from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
 from infra.tracking import log_bytes
-from infra.video import encode_mp4, image_strip_png
+from infra.video import encode_webm, image_strip_png
 from tasks.context import RunContext, configure_torch
 from tasks.models import latest_key, load_latest_policy
 from tasks.records import record_name, write_metrics_record
@@ -55,7 +55,7 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
         traj = result.first_trajectory
         keep = np.unique(np.linspace(0, len(traj) - 1, num=min(len(traj), MAX_VIDEO_FRAMES)).round().astype(int))
         frames = [env.render_state(traj[i], goal, size=128) for i in keep]
-        log_bytes(client, ctx.mlflow_run_id, encode_mp4(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.mp4")
+        log_bytes(client, ctx.mlflow_run_id, encode_webm(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.webm")
         log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
     metrics["time_evaluate_s"] = time.perf_counter() - started
     if log_artifacts:  # an evaluation without artifacts is a side calculation, not the round's

@@ -81,7 +81,7 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
     a = policy.act(np.array([[0.4, -0.4]]), np.array([[0.25, 0.25]]), np.random.default_rng(0))
     assert a.shape == (1,) and 0 <= a[0] < 9
     videos = [a.path for a in client.list_artifacts(run.info.run_id, "eval_videos")]
-    assert videos and videos[-1].endswith(".mp4")
+    assert videos and videos[-1].endswith(".webm")
     assert summary["labels_used"] == 120 and summary["env_steps"] == 1200
 
 
@@ -245,3 +245,47 @@ def test_label_serve_refuses_an_unknown_run(tiny_run, capsys):
     data_dir, _ = tiny_run
     assert cli_main(["label", "serve", "--run-id", "nope", "--data-dir", data_dir]) == 2
     assert "no run 'nope' under" in capsys.readouterr().err
+
+
+def test_the_evaluation_video_plays_in_chromium_from_the_mlflow_server(tiny_run, tmp_path):
+    """The video as the MLflow UI serves it (``/get-artifact`` of an ``mlflow server``
+    over the run's store) loads to readyState 4 in headless Chromium; the same frames
+    as OpenCV's mp4 (``mp4v``) do not (the control: the check can fail)."""
+    import base64
+
+    import cv2
+    from playwright.sync_api import sync_playwright
+
+    from infra.tracking import default_artifact_root
+    from infra.tracking_server import local_tracking_server
+    from tests.test_label_web import _launch_chromium
+
+    data_dir, state = tiny_run
+    summary = state.result()
+    backend = summary["tracking_uri"]
+    client = client_for(backend)
+    video = [a.path for a in client.list_artifacts(summary["mlflow_run_id"], "eval_videos")][-1]
+    mp4 = tmp_path / "control.mp4"
+    writer = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), 10, (64, 64))
+    for i in range(10):
+        writer.write(np.full((64, 64, 3), 20 * i, np.uint8))
+    writer.release()
+    load = """async (src) => {
+        const v = document.createElement('video'); v.muted = true; v.preload = 'auto'; v.src = src;
+        document.body.appendChild(v);
+        const outcome = await new Promise((done) => {
+            v.oncanplaythrough = () => done('ready'); v.onerror = () => done('error ' + (v.error && v.error.code));
+            setTimeout(() => done('timeout'), 20000); });
+        return {outcome, readyState: v.readyState, canPlay: v.canPlayType('video/webm; codecs="vp8"')}; }"""
+    with local_tracking_server(backend, default_artifact_root(backend)) as uri, sync_playwright() as p:
+        browser = _launch_chromium(p)
+        try:
+            page = browser.new_page()
+            page.goto(f"{uri}/health")
+            src = f"{uri}/get-artifact?path={video}&run_uuid={summary['mlflow_run_id']}"
+            played = page.evaluate(load, src)
+            control = page.evaluate(load, "data:video/mp4;base64," + base64.b64encode(mp4.read_bytes()).decode())
+        finally:
+            browser.close()
+    assert played == {"outcome": "ready", "readyState": 4, "canPlay": "probably"}, played
+    assert control["outcome"] == "error 4" and control["readyState"] == 0, control
