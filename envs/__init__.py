@@ -1,4 +1,9 @@
-"""Goal-conditioned, reset-free environments and the registry the CLI uses."""
+"""Goal-conditioned, reset-free environments and the registry the CLI uses.
+
+Importing ``envs`` also registers every env with Gymnasium (``GYMNASIUM_IDS``), so
+``gymnasium.make("gear/FourRooms-v0")`` works after ``import envs`` (or in one step:
+``gymnasium.make("envs:gear/FourRooms-v0")``), with the env's episode length as
+``max_episode_steps``."""
 
 from __future__ import annotations
 
@@ -55,4 +60,28 @@ def _load_builtin() -> None:
         pass
 
 
-__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "make_env", "teleop_envs", "register"]
+# gear name -> (Gymnasium id, entry point, episode length: the env's own spec_.episode_length,
+# written here so that registering imports no simulator; a test keeps the two equal)
+GYMNASIUM_IDS: dict[str, tuple[str, str, int]] = {
+    "four_rooms": ("gear/FourRooms-v0", "envs.four_rooms:FourRoomsEnv", 100),
+    "locobot": ("gear/LoCoBot-v0", "envs.locobot:LocobotEnv", 40),
+    "pusher": ("gear/BlockPusher-v0", "envs.pusher:PusherEnv", 75),
+    "kitchen": ("gear/Kitchen-v0", "envs.kitchen:KitchenEnv", 100),
+}
+
+
+def _register_gymnasium_ids() -> None:
+    import importlib.util
+
+    import gymnasium
+
+    for name, (gym_id, entry_point, steps) in GYMNASIUM_IDS.items():
+        if name == "kitchen" and importlib.util.find_spec("gymnasium_robotics") is None:
+            continue
+        if gym_id not in gymnasium.registry:
+            gymnasium.register(id=gym_id, entry_point=entry_point, max_episode_steps=steps)
+
+
+_register_gymnasium_ids()
+
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]

@@ -401,3 +401,30 @@ def test_kitchen_oracle_in_closed_form():
     expected = np.linalg.norm(START_EE - hook_point(0.0)) + 1.0 + 0.75
     assert kitchen_oracle(far, goal) == pytest.approx(expected)
     assert kitchen_oracle(np.stack([near, far]), goal).shape == (2,)
+
+
+def test_every_env_is_a_registered_gymnasium_id_that_passes_check_env():
+    import warnings
+
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    from envs import GYMNASIUM_IDS, available_envs, env_spec
+
+    assert sorted(GYMNASIUM_IDS) == sorted(set(available_envs()) | {"kitchen"})
+    for name in available_envs():
+        gym_id, _, steps = GYMNASIUM_IDS[name]
+        assert steps == env_spec(name).episode_length, name
+        env = gymnasium.make(gym_id)
+        assert env.spec.id == gym_id and env.spec.max_episode_steps == steps
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env.unwrapped)
+        assert [str(w.message) for w in caught] == [], name
+        obs, _ = env.reset(seed=0)
+        for t in range(steps):
+            obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated:
+                break
+        assert truncated or terminated  # the time limit ends an episode at the env's length
+        env.close()
