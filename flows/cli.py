@@ -58,6 +58,12 @@ def set_quiet_defaults() -> None:
     os.environ.setdefault("PREFECT_LOGGING_TO_API_BATCH_INTERVAL", "5")
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    # one thread count for every library and thread, fixed before torch loads: MKL's
+    # dynamic mode would pick its own count by load, and results would then differ
+    threads = os.environ.get("GEAR_TORCH_THREADS") or str(max(1, os.cpu_count() or 1))
+    os.environ.setdefault("OMP_NUM_THREADS", threads)
+    os.environ.setdefault("MKL_NUM_THREADS", threads)
+    os.environ.setdefault("MKL_DYNAMIC", "FALSE")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -62,7 +62,9 @@ class RunContext:
 
 
 def configure_torch() -> None:
-    """Torch threads: as many as the machine's cores (GEAR_TORCH_THREADS overrides)."""
-    n = int(os.environ.get("GEAR_TORCH_THREADS", "0") or 0) or max(1, os.cpu_count() or 1)
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
+    """Torch threads: as many as the machine's cores (GEAR_TORCH_THREADS overrides).
+    Set in every task, unconditionally: a worker thread's own OpenMP count can read as
+    the wanted one while MKL's process-wide count is another (the entry points also
+    export OMP_NUM_THREADS, MKL_NUM_THREADS and MKL_DYNAMIC=FALSE before torch loads,
+    so that no thread computes with another count)."""
+    torch.set_num_threads(int(os.environ.get("GEAR_TORCH_THREADS", "0") or 0) or max(1, os.cpu_count() or 1))

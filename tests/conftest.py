@@ -4,9 +4,9 @@ import os
 
 from flows.cli import set_quiet_defaults
 
+os.environ.setdefault("GEAR_TORCH_THREADS", "2")
 set_quiet_defaults()
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-os.environ.setdefault("GEAR_TORCH_THREADS", "2")
 
 import pytest  # noqa: E402
 
