@@ -167,6 +167,9 @@ class RunConfig:
     max_labels: stop requesting once this many have been requested (0 = no cap).
     oracle_noise: probability the oracle labeller flips an answer.
     eval_every_rounds / eval_episodes: checkpoint evaluation from rho_0.
+    eval_video_frames: frames of the evaluation video logged at each evaluation (an
+        episode from rho_0, evenly subsampled; a MuJoCo render costs up to 0.3 s a
+        frame); 0 logs no video.
     eval_temperature: the policy's sampling temperature in the evaluation whose success
         rate is reported (``eval_success_rate``); a greedy evaluation is logged beside
         it (``eval_greedy_success_rate``). 0 makes the reported one greedy.
@@ -187,6 +190,7 @@ class RunConfig:
     eval_every_rounds: int = 5
     eval_episodes: int = 10
     eval_temperature: float = 1.0
+    eval_video_frames: int = 60
     collect_ahead: bool = False
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     proximity: ProximityConfig = field(default_factory=ProximityConfig)
@@ -215,6 +219,9 @@ class RunConfig:
             raise ValueError(f"oracle_noise must be in [0, 0.5], got {self.oracle_noise}")
         if self.eval_temperature < 0:
             raise ValueError(f"eval_temperature must be >= 0, got {self.eval_temperature}")
+        if not isinstance(self.eval_video_frames, int) or isinstance(self.eval_video_frames, bool) \
+                or self.eval_video_frames < 0:
+            raise ValueError(f"eval_video_frames must be an integer >= 0 (0: no video), got {self.eval_video_frames!r}")
         if self.eval_every_rounds <= 0 or self.eval_episodes <= 0:
             raise ValueError("eval_every_rounds and eval_episodes must be > 0")
 

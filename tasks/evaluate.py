@@ -19,9 +19,6 @@ from tasks.models import latest_key, load_latest_policy
 from tasks.records import record_name, write_metrics_record
 
 
-MAX_VIDEO_FRAMES = 60  # MuJoCo renders cost up to 0.3 s a frame: a video shows at most this many
-
-
 @task(name="evaluate", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: bool = True) -> dict:
     """Evaluates round ``round_index``'s policy; an evaluation that finished before a
@@ -50,13 +47,15 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
             if found is not None:
                 log_bytes(client, ctx.mlflow_run_id, ctx.store.store.get_bytes(found[1]), "checkpoints",
                           f"{kind}-{found[0]:06d}.pt")
-        env = ctx.make_env()
-        goal = env.forward_goal
-        traj = result.first_trajectory
-        keep = np.unique(np.linspace(0, len(traj) - 1, num=min(len(traj), MAX_VIDEO_FRAMES)).round().astype(int))
-        frames = [env.render_state(traj[i], goal, size=128) for i in keep]
-        log_bytes(client, ctx.mlflow_run_id, encode_webm(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.webm")
-        log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
+        if ctx.config.eval_video_frames:  # MuJoCo renders cost up to 0.3 s a frame: at most this many
+            env = ctx.make_env()
+            goal = env.forward_goal
+            traj = result.first_trajectory
+            n = min(len(traj), ctx.config.eval_video_frames)
+            keep = np.unique(np.linspace(0, len(traj) - 1, num=n).round().astype(int))
+            frames = [env.render_state(traj[i], goal, size=128) for i in keep]
+            log_bytes(client, ctx.mlflow_run_id, encode_webm(frames, fps=10), "eval_videos", f"eval-{env_steps:08d}.webm")
+            log_bytes(client, ctx.mlflow_run_id, image_strip_png(frames, n=10), "eval_strips", f"eval-{env_steps:08d}.png")
     metrics["time_evaluate_s"] = time.perf_counter() - started
     if log_artifacts:  # an evaluation without artifacts is a side calculation, not the round's
         crash_point("evaluate.before_record")

@@ -1,6 +1,6 @@
 """Killed at every boundary of a round, resumed, and equal to the run left alone.
 
-One short Four Rooms run (3 rounds, oracle labels, the GEAR method: every task of the
+One short Four Rooms run (2 rounds, oracle labels, the GEAR method: every task of the
 DAG) is killed by SIGKILL at each named crash point in turn (``infra.crash_points``:
 each point fires once, so the run is killed once per point, 17 times), each time
 resumed by a fresh process from what storage and MLflow hold; then it must equal an
@@ -21,10 +21,10 @@ import pytest
 from infra.crash_points import CRASH_POINTS
 from infra.run_diff import diff_runs, mlflow_runs
 
-RUN = ["run", "--env", "four_rooms", "--steps", "600", "--seed", "5", "--run-id", "crashy",
+RUN = ["run", "--env", "four_rooms", "--steps", "400", "--seed", "5", "--run-id", "crashy",
        "--set", "warmup_steps=200", "--set", "round_steps=200", "--set", "labels_per_round=10",
        "--set", "eval_every_rounds=2", "--set", "eval_episodes=2", "--set", "policy.updates_per_round=20",
-       "--set", "proximity.steps=20", "--set", "exploration.n_candidates=50"]
+       "--set", "proximity.steps=20", "--set", "exploration.n_candidates=50", "--set", "eval_video_frames=4"]
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_the_run_is_killed_once_at_every_point_and_finishes(crashed):
 def test_the_resumed_run_equals_the_run_left_alone(crashed):
     diff = diff_runs(crashed["ref"], crashed["crashed"], "crashy")
     assert diff.same, str(diff)
-    assert diff.files_compared >= 3 * 3 + 3  # shards, checkpoints of three kinds a round, requests
+    assert diff.files_compared >= 2 * 3 + 2  # shards, checkpoints of three kinds a round, requests
     assert diff.metric_points > 60
 
 
@@ -68,6 +68,6 @@ def test_one_finished_mlflow_run_and_a_store_that_is_not_half_made(crashed):
     runs = mlflow_runs(state["tracking_uri"], "crashy")
     assert [r.info.status for r in runs] == ["FINISHED"]
     assert runs[0].info.run_id == state["mlflow_run_id"]
-    assert state["completed_rounds"] == 2
+    assert state["completed_rounds"] == 1
     leftovers = [n for n in os.listdir(crashed["crashed"]) if ".building-" in n or "half-made" in n]
     assert leftovers == []

@@ -23,6 +23,7 @@ TINY = {
     "proximity.steps": 20,
     "proximity.network": {"hidden": (32, 32), "fourier_scale": 4},
     "exploration.n_candidates": 100,
+    "eval_video_frames": 8,
 }
 
 

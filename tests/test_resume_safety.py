@@ -23,7 +23,7 @@ from tests.test_flow import _overrides
 RUN_ID = "fragile"
 TINY_ARGS = ["--set", "round_steps=400", "--set", "warmup_steps=400", "--set", "labels_per_round=20",
              "--set", "eval_every_rounds=2", "--set", "eval_episodes=2", "--set", "policy.updates_per_round=20",
-             "--set", "proximity.steps=20", "--set", "exploration.n_candidates=100"]
+             "--set", "proximity.steps=20", "--set", "exploration.n_candidates=100", "--set", "eval_video_frames=4"]
 
 
 @pytest.fixture(scope="module")
