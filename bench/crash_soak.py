@@ -5,7 +5,8 @@ same run left alone (issue 14's random soak).
 
 One uninterrupted reference run first (its wall time T); then each trial starts the
 same run in a fresh data dir, sends SIGKILL to the `gear` process (the PID started,
-not its group) at a moment drawn uniformly from [3 s, 0.95 T] (seeded), resumes it to
+not its group) at a moment drawn uniformly from [3 s, 0.95 T] (seeded), waits up to
+10 s for the killed run's processes to be gone (zombies not counted), resumes it to
 the end with a new `gear run`, and compares it with the reference
 (``infra.run_diff``: shards, checkpoints, requests, labels, every MLflow metric at
 every step once with equal values, one FINISHED run). It also counts processes of the
@@ -59,7 +60,16 @@ def _start_time(pid: int) -> str:
 
 
 def alive(procs: set[tuple[int, str]]) -> list[int]:
-    return [p for p, start in procs if start and _start_time(p) == start]
+    """Those still running (a zombie, dead and waiting to be reaped, is not)."""
+    return [p for p, start in procs if start and _start_time(p) == start and _state(p) not in ("Z", "X", "")]
+
+
+def _state(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return ""
 
 
 def gear(args: list[str], log: Path, env: dict) -> subprocess.Popen:
@@ -105,7 +115,10 @@ def main() -> int:
             tree |= descendants(proc.pid)
             os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-        time.sleep(3.0)
+        killed_at = time.perf_counter()
+        while alive(tree) and time.perf_counter() - killed_at < 10.0:  # the run's own clean-up, at most 10 s
+            time.sleep(0.1)
+        clean_s = time.perf_counter() - killed_at
         left = alive(tree)
         for p in left:  # do not let one trial's leftovers slow the next
             with _quiet():
@@ -114,9 +127,10 @@ def main() -> int:
         diff = diff_runs(str(ref), str(data), "soak")
         state = json.loads((data / "runs" / "soak" / "run.json").read_text())
         trials.append({"trial": i, "kill_at_s": round(kill_at, 1), "killed": killed, "resume_exit": resumed,
-                       "left_alive": len(left), "same": diff.same, "differences": diff.differences[:10],
+                       "left_alive": len(left), "processes": len(tree), "cleaned_in_s": round(clean_s, 2), "same": diff.same, "differences": diff.differences[:10],
                        "metric_points": diff.metric_points, "completed_rounds": state.get("completed_rounds")})
-        print(f"trial {i:2d}: kill at {kill_at:5.1f} s  killed={killed}  left alive={len(left)}  "
+        print(f"trial {i:2d}: kill at {kill_at:5.1f} s  killed={killed}  {len(tree)} processes, "
+              f"{len(left)} alive after 10 s (all gone in {clean_s:.1f} s)  "
               f"resume exit={resumed}  {diff}", flush=True)
     same = sum(t["same"] for t in trials)
     killed = sum(t["killed"] for t in trials)
