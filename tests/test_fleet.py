@@ -135,7 +135,8 @@ def test_a_run_stored_before_collectors_resumes_exactly_as_the_old_code_continue
     state["mlflow_run_id"] = client.create_run(client.create_experiment("gear-four_rooms")).info.run_id
     state["tracking_uri"] = tracking_uri
     state_path.write_text(json.dumps(state))
-    summary = gear_run_flow(steps=1600, seed=5, data_dir=str(tmp_path), run_id="old-layout", overrides=_overrides())
+    stored = {k: v for k, v in _overrides().items() if k != "eval_video_frames"}  # the old run has the default
+    summary = gear_run_flow(steps=1600, seed=5, data_dir=str(tmp_path), run_id="old-layout", overrides=stored)
     assert summary["env_steps"] == 1600 and summary["mlflow_run_id"] == state["mlflow_run_id"]
     run = RunStore(LocalBlobStore(tmp_path), "old-layout")
     assert run.shards() == [ShardKey(r, 0) for r in range(4)]
