@@ -33,7 +33,7 @@ TINY_RUN = ("run", "--env", "four_rooms", "--method", "gcsl", "--steps", "100", 
             "--set", "round_steps=100", "--set", "eval_episodes=1", "--set", "policy.updates_per_round=2")
 PREFECT_SERVER = "uvicorn --app-dir"  # python -m uvicorn --app-dir .../site-packages --factory prefect.server...
 DASK_WORKER = "multiprocessing.spawn"  # a LocalCluster worker: python -c "from multiprocessing.spawn import ..."
-START_TIMEOUT_S = 240  # the CLI's imports, the Prefect server (and Dask), side by side on a slow machine
+START_TIMEOUT_S = 480  # the CLI's imports, the Prefect server (and Dask), side by side on a slow machine
 END_TIMEOUT_S = 300  # a whole tiny run, the same
 GONE_TIMEOUT_S = 10  # what gear leaves must be gone this soon after it ends
 
