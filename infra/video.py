@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 
 import cv2
 import numpy as np
+
+
+@contextlib.contextmanager
+def _stderr_silenced():
+    """File descriptor 2 pointed at /dev/null for the block (C code's prints included)."""
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def encode_webm(frames: list[np.ndarray], fps: int = 10) -> bytes:
@@ -18,7 +32,8 @@ def encode_webm(frames: list[np.ndarray], fps: int = 10) -> bytes:
     h, w = frames[0].shape[:2]
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "video.webm")
-        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"VP80"), fps, (w, h))
+        with _stderr_silenced():  # FFmpeg's WebM muxer keeps no codec tags: OpenCV prints that it ignores "VP80"
+            writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"VP80"), fps, (w, h))
         if not writer.isOpened():
             raise RuntimeError("OpenCV could not open a VP8 (WebM) video writer")
         for f in frames:
