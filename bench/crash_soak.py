@@ -51,25 +51,22 @@ def descendants(pid: int) -> set[tuple[int, str]]:
     return out
 
 
-def _start_time(pid: int) -> str:
+def _stat_field(pid: int, index: int) -> str:
+    """Field ``index`` of /proc/<pid>/stat after the command name (0: state, 19: start time)."""
     try:
         with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[19]
+            return fh.read().rsplit(")", 1)[1].split()[index]
     except FileNotFoundError:
         return ""
+
+
+def _start_time(pid: int) -> str:
+    return _stat_field(pid, 19)
 
 
 def alive(procs: set[tuple[int, str]]) -> list[int]:
     """Those still running (a zombie, dead and waiting to be reaped, is not)."""
-    return [p for p, start in procs if start and _start_time(p) == start and _state(p) not in ("Z", "X", "")]
-
-
-def _state(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0]
-    except FileNotFoundError:
-        return ""
+    return [p for p, start in procs if start and _start_time(p) == start and _stat_field(p, 0) not in ("Z", "X", "")]
 
 
 def gear(args: list[str], log: Path, env: dict) -> subprocess.Popen:
