@@ -120,6 +120,9 @@ def check_resumable(data_dir: str, run_id: str | None, tracking_uri: str | None 
     state = RunStore(store, run_id).read_state()
     if state is None:
         return False
+    checked = (str(store.url), run_id, tracking_uri or state["tracking_uri"], json.dumps(state, sort_keys=True))
+    if checked in _CHECKED:  # the CLI checked it just before starting the flow, which checks again
+        return True
     ctx = RunContext(config=RunConfig.from_dict(state["config"]), data_dir=_ctx_data_dir(store, data_dir), run_id=run_id,
                      tracking_uri=tracking_uri or state["tracking_uri"], mlflow_run_id=state["mlflow_run_id"],
                      s3_endpoint_url=s3_endpoint_url)
@@ -132,7 +135,11 @@ def check_resumable(data_dir: str, run_id: str | None, tracking_uri: str | None 
         raise ValueError(f"the MLflow run {ctx.mlflow_run_id} of run {run_id!r} is not in the tracking store "
                          f"{ctx.tracking_uri}; resume with --tracking-uri {state['tracking_uri']} "
                          "(the store run.json names)") from None
+    _CHECKED.add(checked)
     return True
+
+
+_CHECKED: set[tuple] = set()  # (store, run id, tracking URI, run.json) checked by this process
 
 
 def _ctx_data_dir(store, data_dir: str) -> str:
