@@ -4,7 +4,7 @@ Each round::
 
     collect(r, 0..N-1) --> train_density(r)                             (gear)
                        --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge)
-                       --> train_policy(r) --> evaluate(r)                 (every few rounds)
+                       --> train_policy(r) --> evaluate(r) --> publish_policy(r)   (every few rounds)
                        --> collect(r+1, 0..N-1)        (with collect_ahead, beside round r's training)
 
 One ``collect`` task per collector (robot), each writing shard (r, collector).
@@ -59,6 +59,7 @@ from tasks.context import RunContext
 from tasks.evaluate import evaluate
 from tasks.labels import harvest_labels, harvest_metrics, label_metrics, label_request, mturk_hit_ids
 from tasks.preflight import check_run_files
+from tasks.publish import publish_policy
 from tasks.records import record_name
 from tasks.train import train_density, train_policy, train_proximity
 
@@ -235,7 +236,10 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
             metrics.update(out["metrics"])
     env_steps = steps_through_round(ctx, r)
     if r == 0 or r % c.eval_every_rounds == 0 or r == c.n_rounds:
-        metrics.update(evaluate.submit(ctx, r, env_steps, wait_for=[futures["policy"]]).result()["metrics"])
+        evaluated = evaluate.submit(ctx, r, env_steps, wait_for=[futures["policy"]]).result()["metrics"]
+        metrics.update(evaluated)
+        published = publish_policy.submit(ctx, r, env_steps, evaluated).result()
+        metrics["time_publish_s"] = float(published.get("time_publish_s", 0.0))
     if c.uses_labels:
         metrics.update(label_metrics(ctx))
     if c.labeler == "mturk" and "eval_success_rate" in metrics:

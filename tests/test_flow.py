@@ -86,6 +86,59 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
     assert summary["labels_used"] == 120 and summary["env_steps"] == 1200
 
 
+def test_the_deployable_policy_is_registered_and_loads_with_pyfunc(tiny_run):
+    import mlflow
+
+    from envs import make_env
+    from gear_core.evaluation import wilson_interval
+
+    data_dir, state = tiny_run
+    summary = state.result()
+    uri, run_id = summary["tracking_uri"], summary["mlflow_run_id"]
+    client = client_for(uri)
+    run = client.get_run(run_id)
+    logged = client.search_logged_models([run.info.experiment_id], filter_string="tags.`gear.run_id` = 'tiny'")
+    assert sorted(int(m.tags["gear.round"]) for m in logged) == [0, 2]  # one model per evaluation
+    assert all(str(m.status) == "READY" and m.source_run_id == run_id for m in logged)
+    # the rule: the best lower 95% bound of success from rho_0, ties to the later evaluation
+    hist = client.get_metric_history(run_id, "eval_success_rate")
+    lows = {m.step: wilson_interval(round(m.value * 3), 3)[0] for m in hist}
+    chosen_step = max(lows, key=lambda s: (round(lows[s], 9), s))
+    assert run.data.tags["gear.deployable_env_steps"] == str(chosen_step)
+    chosen = run.data.tags["gear.deployable_checkpoint"]
+    assert chosen == {400: "policy-000000.pt", 1200: "policy-000002.pt"}[chosen_step]
+    version = client.get_model_version_by_alias("gear-four_rooms-gear", "run-tiny")
+    assert version.tags["gear.checkpoint"] == chosen and version.run_id == run_id
+    assert run.data.tags["gear.deployable_model_uri"] == f"models:/gear-four_rooms-gear/{version.version}"
+
+    previous = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_registry_uri(uri)
+    try:
+        model = mlflow.pyfunc.load_model("models:/gear-four_rooms-gear@run-tiny")
+    finally:
+        mlflow.set_tracking_uri(previous[0])
+        mlflow.set_registry_uri(previous[1])
+    assert model.metadata.get_input_schema().input_names() == ["state_0", "state_1", "goal_0", "goal_1"]
+    assert model.metadata.get_output_schema().input_names() == ["action"]
+    policy, _ = policy_from_bytes(download_bytes(uri, run_id, f"checkpoints/{chosen}"))
+    env = make_env("four_rooms")
+    s = env.reset(seed=0)[0]["observation"]
+    rng = np.random.default_rng(0)
+    moved = 0
+    for _ in range(30):  # the registered model acts in the env as the checkpoint's policy does
+        frame = pd.DataFrame([list(s) + list(env.forward_goal)], columns=["state_0", "state_1", "goal_0", "goal_1"])
+        action = int(model.predict(frame, params={"temperature": 0.0})["action"].iloc[0])
+        assert action == int(policy.act(np.asarray([s]), np.asarray([env.forward_goal]), rng, temperature=0.0)[0])
+        nxt = env.step(action)[0]["observation"]
+        moved += bool(np.linalg.norm(nxt - s) > 0)
+        s = nxt
+    assert moved > 0
+    sampled = model.predict(pd.DataFrame(np.zeros((200, 4)), columns=["state_0", "state_1", "goal_0", "goal_1"]),
+                            params={"temperature": 1.0, "seed": 1})["action"]
+    assert sampled.between(0, 8).all() and sampled.nunique() > 1
+
+
 def test_each_of_the_six_tasks_ran_under_prefect(tiny_run):
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
