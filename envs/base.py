@@ -47,6 +47,13 @@ class EnvSpec:
         Policies and proximity models are conditioned on these alone: a LoCoBot goal
         is a place, and a relabelled goal's heading (whatever the robot happened to
         face there) would otherwise be one more target the policy must hit.
+    action_names: a short name of each action (``E``, ``rotate_cw``).
+    state_names / state_units: what each state dimension is and its unit (``m``,
+        ``rad``), as the env's code computes it; they name the state columns of stored
+        shards (``obs_2`` of LoCoBot is ``theta`` in ``pi rad``).
+    action_meanings: what each action does, one line each (``E: x +0.05``).
+    direction_meanings: what the two commanded goals are (direction 0: the task goal,
+        1: back to the initial state) in this env's terms.
     """
 
     name: str
@@ -63,6 +70,10 @@ class EnvSpec:
     action_names: tuple[str, ...] = field(default=())
     periodic_dims: tuple[int, ...] = field(default=())
     goal_dims: tuple[int, ...] = field(default=())
+    state_names: tuple[str, ...] = field(default=())
+    state_units: tuple[str, ...] = field(default=())
+    action_meanings: tuple[str, ...] = field(default=())
+    direction_meanings: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         d = len(self.state_low)
@@ -80,6 +91,36 @@ class EnvSpec:
             raise ValueError(f"EnvSpec {self.name!r}: goal_dims {self.goal_dims} must index the {d} state dims")
         if self.n_actions < 2:
             raise ValueError(f"EnvSpec {self.name!r}: n_actions must be >= 2, got {self.n_actions}")
+        for label, value, n in (("state_names", self.state_names, d), ("state_units", self.state_units, d),
+                                ("action_names", self.action_names, self.n_actions),
+                                ("action_meanings", self.action_meanings, self.n_actions),
+                                ("direction_meanings", self.direction_meanings, 2)):
+            if value and len(value) != n:
+                raise ValueError(f"EnvSpec {self.name!r}: {label} has {len(value)} entries, accepted: {n} (or none)")
+
+    def facts(self) -> dict:
+        """What a stored state, action or direction of this env means, as plain JSON
+        (kept in run.json and in the Parquet metadata of every shard)."""
+        d = self.state_dim
+        return {
+            "env": self.name,
+            "state_dim": d,
+            "state_names": list(self.state_names or (f"dim_{k}" for k in range(d))),
+            "state_units": list(self.state_units or ("",) * d),
+            "state_low": list(self.state_low),
+            "state_high": list(self.state_high),
+            "periodic_dims": list(self.periodic_dims),
+            "goal_dims": self.goal_index.tolist(),
+            "n_actions": self.n_actions,
+            "action_names": list(self.action_names or (str(a) for a in range(self.n_actions))),
+            "action_meanings": list(self.action_meanings),
+            "direction_meanings": dict(zip(("0", "1"), self.direction_meanings)),
+            "forward_goal": list(self.forward_goal),
+            "backward_goal": list(self.backward_goal),
+            "success_threshold": self.success_threshold,
+            "episode_length": self.episode_length,
+            "eval_horizon": self.eval_horizon,
+        }
 
     @property
     def state_dim(self) -> int:
@@ -102,6 +143,24 @@ class EnvSpec:
     @property
     def high(self) -> np.ndarray:
         return np.asarray(self.state_high, dtype=np.float64)
+
+
+_COMPASS = {(1, 0): "east", (1, 1): "north-east", (0, 1): "north", (-1, 1): "north-west", (-1, 0): "west",
+            (-1, -1): "south-west", (0, -1): "south", (1, -1): "south-east"}
+
+
+def move_meanings(names: tuple[str, ...], deltas: np.ndarray, axes: tuple[str, ...], unit: str = "",
+                  what: str = "move", compass: bool = False) -> tuple[str, ...]:
+    """One line per action that moves along ``axes`` by a row of ``deltas``
+    (``"NE: move x +0.05, y +0.05 (north-east)"``, the compass word with ``compass``:
+    +x east, +y north); an all-zero row is ``"noop: no move"``."""
+    unit = f" {unit}" if unit else ""
+    out = []
+    for name, delta in zip(names, np.asarray(deltas, dtype=np.float64)):
+        moves = [f"{axis} {v:+g}{unit}" for axis, v in zip(axes, delta) if v]
+        heading = f" ({_COMPASS[tuple(int(v) for v in np.sign(delta[:2]))]})" if compass and moves else ""
+        out.append(f"{name}: {what} {', '.join(moves)}{heading}" if moves else f"{name}: no move")
+    return tuple(out)
 
 
 class GoalEnv(gym.Env):

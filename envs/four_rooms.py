@@ -21,7 +21,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from envs.base import EnvSpec, GoalEnv
+from envs.base import EnvSpec, GoalEnv, move_meanings
 from envs.geometry import (
     free_corners,
     pairwise_corner_distances,
@@ -62,6 +62,12 @@ FOUR_ROOMS_SPEC = EnvSpec(
     forward_goal=(0.25, 0.25),
     backward_goal=(0.4, -0.4),
     action_names=ACTION_NAMES,
+    # a point in the plane; the arena's sides are 1.2 long, in no physical unit
+    state_names=("x", "y"),
+    state_units=("unitless", "unitless"),
+    action_meanings=move_meanings(ACTION_NAMES, ACTION_DELTAS, ("x", "y"), compass=True),  # into a wall: slides
+    direction_meanings=("towards the task goal (0.25, 0.25) in the top-right room",
+                        "back to the start (0.4, -0.4) in the bottom-right room"),
 )
 RHO0_NOISE = 0.02
 

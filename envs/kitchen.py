@@ -58,7 +58,7 @@ from envs import mujoco_render  # noqa: F401  (sets MUJOCO_GL before mujoco load
 import mujoco
 import numpy as np
 
-from envs.base import EnvSpec, GoalEnv
+from envs.base import EnvSpec, GoalEnv, move_meanings
 from envs.mujoco_render import SceneRenderer
 
 STEP = 0.025
@@ -109,6 +109,11 @@ KITCHEN_SPEC = EnvSpec(
     forward_goal=(*OPEN_EE, OPEN_ANGLE),
     backward_goal=(*START_EE, 0.0),
     action_names=ACTION_NAMES,
+    state_names=("ee_x", "ee_y", "ee_z", "microwave_angle"),
+    state_units=("m", "m", "m", "rad"),  # the door angle: 0 closed, negative open
+    action_meanings=move_meanings(ACTION_NAMES, ACTION_DELTAS, ("x", "y", "z"), "m", what="move the fingertip"),
+    direction_meanings=(f"open the microwave door to {OPEN_ANGLE:g} rad (the fingertip at the handle's hook point)",
+                        "close the door (0 rad) and bring the fingertip back to its start pose"),
 )
 
 

@@ -81,6 +81,16 @@ LOCOBOT_SPEC = EnvSpec(
     action_names=ACTION_NAMES,
     periodic_dims=(2,),
     goal_dims=(0, 1),
+    state_names=("x", "y", "theta"),
+    state_units=("m", "m", "pi rad"),  # theta = yaw / pi in (-1, 1]; 0 faces +x, 0.5 faces +y
+    action_meanings=(
+        f"rotate_cw: turn clockwise by {TURN_STEP * 180:g} deg (theta -{TURN_STEP:.4g})",
+        f"rotate_ccw: turn counter-clockwise by {TURN_STEP * 180:g} deg (theta +{TURN_STEP:.4g})",
+        f"forward: drive {FORWARD_STEP:g} m along the heading (stops {CONTACT_TOLERANCE * 1000:g} mm short of a contact)",
+        "noop: no move",
+    ),
+    direction_meanings=("towards the task goal (-2.25, 1.25) across the room (position only; its theta 0.5 faces +y)",
+                        "back to the start (2, -1)"),
 )
 
 

@@ -44,7 +44,7 @@ from envs import mujoco_render  # noqa: F401  (sets MUJOCO_GL before mujoco load
 import mujoco
 import numpy as np
 
-from envs.base import EnvSpec, GoalEnv
+from envs.base import EnvSpec, GoalEnv, move_meanings
 from envs.mujoco_render import SceneRenderer
 
 XML_PATH = Path(__file__).with_name("pusher.xml")
@@ -82,6 +82,11 @@ PUSHER_SPEC = EnvSpec(
     forward_goal=(0.16, 0.68, 0.18, 0.68),
     backward_goal=(-0.15, 0.52, -0.15, 0.5),
     action_names=ACTION_NAMES,
+    state_names=("hand_x", "hand_y", "puck_x", "puck_y"),
+    state_units=("m", "m", "m", "m"),
+    action_meanings=move_meanings(ACTION_NAMES, ACTION_DELTAS, ("x", "y"), "m", what="move the finger"),
+    direction_meanings=("push the puck to the task goal (0.18, 0.68), past both walls (the hand's goal is not tested)",
+                        "push the puck back to its start (-0.15, 0.5)"),
 )
 RESET_STATE = np.array([-0.15, 0.45, -0.15, 0.55])
 

@@ -97,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_sweep_parser(sub)
 
+    from flows.data_cli import add_data_parser
+
+    add_data_parser(sub)
+
     sub.add_parser("envs", help="list the environments")
 
     label = sub.add_parser("label", help="labelling tools")
@@ -201,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
             from flows.sweep_cli import cmd_sweep
 
             return cmd_sweep(args)
+        if args.command == "data":
+            from flows.data_cli import cmd_data
+
+            return cmd_data(args)
         if args.command == "label" and args.label_command == "serve":
             return cmd_label_serve(args)
     except (ValueError, FileExistsError) as exc:

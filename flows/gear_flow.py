@@ -152,7 +152,14 @@ def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id:
     """A new run, or the existing run ``run_id`` resumed (with its stored config and
     tracking store; only the step budget may grow, and an ``overridden`` field that
     differs from the stored run is refused). A resume changes nothing until its files
-    have been read (``check_resumable``). Returns (context, first round to do)."""
+    have been read (``check_resumable``). Returns (context, first round to do).
+
+    run.json describes the run on its own: run id, env, method, when it was created, the
+    data dir, the code version that last opened it and the env's facts (state names and
+    units, actions, directions); an older run.json gains them here."""
+    from envs import env_spec
+    from infra.provenance import code_version
+
     store = open_store(data_dir, endpoint_url=s3_endpoint_url)
     run_id = run_id or f"{config.env}-{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
     run = RunStore(store, run_id)
@@ -172,9 +179,16 @@ def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id:
         mlflow_run_id = start_run(client, experiment_id, run_id, params,
                                   tags={"gear.run_id": run_id, "gear.env": config.env, "gear.method": config.method})
         crash_point("run.after_create")
+    created_at = (state or {}).get("created_at")
+    if not created_at:  # a new run: now; an older run.json without it: when its MLflow run started
+        started_s = client.get_run(mlflow_run_id).info.start_time / 1000 if state else time.time()
+        created_at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started_s))
     new_state = dict(state or {}) | {"config": config.to_dict(), "mlflow_run_id": mlflow_run_id,
                                      "tracking_uri": tracking_uri,
-                                     "completed_rounds": (state or {}).get("completed_rounds", -1)}
+                                     "completed_rounds": (state or {}).get("completed_rounds", -1),
+                                     "run_id": run_id, "env": config.env, "method": config.method,
+                                     "created_at": created_at, "data_dir": str(store.url),
+                                     "code_version": code_version(), "env_spec": env_spec(config.env).facts()}
     if new_state != state:
         run.write_state(new_state)
     crash_point("run.after_state")

@@ -32,10 +32,24 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
 
 @dataclass(frozen=True)
 class EvaluationResult:
+    """Every rollout of an evaluation: per episode e, ``trajectories[e]`` holds its
+    states (steps[e] + 1, d) from the rho_0 sample on, ``actions[e]`` (steps[e],) the
+    actions taken in them, ``distances[e]`` and ``reached[e]`` (steps[e] + 1,) each
+    state's oracle distance to ``goal`` and whether it passed the success test."""
+
     success: np.ndarray  # (episodes,) bool
     final_distance: np.ndarray  # (episodes,) oracle distance to the goal at the end
     steps: np.ndarray  # (episodes,) steps taken
-    first_trajectory: np.ndarray  # (T, d) states of episode 0, for videos
+    goal: np.ndarray  # (d,) the goal commanded
+    trajectories: tuple[np.ndarray, ...]
+    actions: tuple[np.ndarray, ...]
+    distances: tuple[np.ndarray, ...]
+    reached: tuple[np.ndarray, ...]
+
+    @property
+    def first_trajectory(self) -> np.ndarray:
+        """(T, d) states of episode 0, for videos."""
+        return self.trajectories[0]
 
     @property
     def success_rate(self) -> float:
@@ -64,12 +78,18 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
     spec = envs[0].spec_
     goal = envs[0].forward_goal if goal is None else np.asarray(goal, dtype=np.float64)
     starts = envs[0].sample_rho0(rng, episodes)
+    visited: list[list[np.ndarray]] = []
+    distances: list[list[float]] = []
+    reached: list[list[bool]] = []
     for env, s0 in zip(envs, starts):
-        env.reset(seed=int(rng.integers(2**31)), options={"state": s0, "goal": goal})
+        _, info = env.reset(seed=int(rng.integers(2**31)), options={"state": s0, "goal": goal})
+        visited.append([env.state])
+        distances.append([info["oracle_distance"]])
+        reached.append([bool(info["is_success"])])
+    taken: list[list[int]] = [[] for _ in range(episodes)]
     active = np.ones(episodes, dtype=bool)
     success = np.zeros(episodes, dtype=bool)
     steps = np.zeros(episodes, dtype=np.int64)
-    first = [envs[0].state]
     for _ in range(spec.eval_horizon):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -79,10 +99,17 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
         for i, a in zip(idx, actions):
             _, _, _, _, info = envs[i].step(int(a))
             steps[i] += 1
-            if i == 0:
-                first.append(envs[0].state)
+            taken[i].append(int(a))
+            visited[i].append(envs[i].state)
+            distances[i].append(info["oracle_distance"])
+            reached[i].append(bool(info["is_success"]))
             if info["is_success"]:
                 success[i] = True
                 active[i] = False
     final = np.array([float(env.oracle_distance(env.state, goal)) for env in envs])
-    return EvaluationResult(success=success, final_distance=final, steps=steps, first_trajectory=np.asarray(first))
+    return EvaluationResult(
+        success=success, final_distance=final, steps=steps, goal=goal.copy(),
+        trajectories=tuple(np.asarray(v, dtype=np.float64) for v in visited),
+        actions=tuple(np.asarray(a, dtype=np.int64) for a in taken),
+        distances=tuple(np.asarray(d, dtype=np.float64) for d in distances),
+        reached=tuple(np.asarray(r, dtype=bool) for r in reached))

@@ -6,6 +6,8 @@ Layout under the store root (the same on disk and on S3)::
                                                       env step (immutable)
     runs/<run_id>/requests/<request_id>.parquet       comparison pairs waiting for answers
     runs/<run_id>/labels/<source>-<batch>.parquet     answered comparisons (immutable)
+    runs/<run_id>/evaluations/eval-000010.parquet     every rollout of round 10's evaluation from
+                                                      rho_0 (immutable)
     runs/<run_id>/checkpoints/<kind>-000010.pt        model checkpoints (round 10)
     runs/<run_id>/records/<task>-000010[-c001].json   what a finished task measured (written
                                                       just before its output, so a task skipped on
@@ -22,6 +24,14 @@ half a shard; a shard key is never written twice (writing an existing key is ref
 so nothing is read twice. Shards are immutable, so a process keeps the ones it has read
 (``ImmutableCache``) and reads each at most once. Labels are deduplicated by ``label_id`` on read,
 which makes ingestion idempotent (an MTurk label id is ``<assignment id>:<question id>``).
+
+Every Parquet file written here carries a ``gear`` entry in its schema metadata (JSON,
+``file_metadata`` reads it): the kind of file, run id, env and the env's facts (state
+names and units, action names and meanings, what a direction means), what each column
+means, the code version, and per kind the round and collector (shards), request id
+(requests) or label shard name. The env is the one run.json names; files of a run
+without a run.json carry ``env`` null. Files written before the metadata existed have
+none and read as before.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ import pyarrow.parquet as pq
 
 from infra.blob_store import BlobStore
 from infra.corruption import CorruptFileError, move_aside_hint
+from infra.provenance import code_version
 
 LABEL_ANSWERS = ("i", "j", "unknown")
 LABEL_COLUMNS = (
@@ -48,6 +59,58 @@ LABEL_COLUMNS = (
 )
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
 _SHARD_RE = re.compile(r"shard-(\d+)(?:-c(\d+))?\.parquet$")
+_EVAL_RE = re.compile(r"eval-(\d+)\.parquet$")
+_STATE_COLUMN_RE = re.compile(r"^(obs|next_obs|goal|subgoal)_(\d+)$")
+
+METADATA_KEY = b"gear"
+METADATA_FORMAT = "gear/1"
+STATE_PREFIXES = {
+    "obs": "state before the action",
+    "next_obs": "state after the action",
+    "goal": "the commanded task goal (forward goal or initial state)",
+    "subgoal": "the sub-goal the policy was commanded",
+}
+TRAJECTORY_COLUMNS = {
+    "run_id": "the run",
+    "shard_id": "the round that collected the row",
+    "collector": "the collector (robot) that collected it; (shard_id, collector) is one relabelling stream",
+    "episode": "episode counter of the run (an episode commands one goal)",
+    "step": "step index within the episode",
+    "row": "row index within the shard",
+    "action": "the discrete action taken (see env_spec.action_meanings)",
+    "direction": "0: towards the task goal, 1: back towards the initial state (see env_spec.direction_meanings)",
+    "random_exploration": "the action was random (after a stop, nothing reachable, epsilon, warm start)",
+    "teleop": "a teleoperated warm-start demo step",
+    "oracle_distance": "the env's distance from next_obs to the task goal (for analysis only)",
+    "is_success": "next_obs reached the task goal",
+    "policy_round": "the round whose checkpoints acted (-1: the warm start, no policy)",
+}
+LABEL_COLUMN_MEANINGS = {
+    "label_id": "unique id of the answer (labels are deduplicated by it on read)",
+    "run_id": "the run",
+    "request_id": "the comparison request answered",
+    "pair_id": "the pair of that request",
+    "s_i": "first state of the pair (a list, in env_spec.state_names order)",
+    "s_j": "second state of the pair (a list, in env_spec.state_names order)",
+    "goal": "the goal both are compared against (a list, in env_spec.state_names order)",
+    "answer": "i: s_i is closer to the goal, j: s_j is, unknown: the labeller could not tell",
+    "source": "who answered: oracle, web or mturk",
+    "annotator": "the answering person or process",
+    "hit_id": "the MTurk HIT (empty for other sources)",
+    "assignment_id": "the MTurk assignment (empty for other sources)",
+    "created_at": "when the answer was stored (UTC)",
+}
+EVALUATION_COLUMNS = {
+    "run_id": "the run",
+    "round": "the round whose policy was evaluated",
+    "env_steps": "env steps of the run when it was evaluated",
+    "mode": "sampled: actions sampled at the evaluation temperature, greedy: the most likely action",
+    "episode": "the rollout (each starts from its own rho_0 sample)",
+    "t": "step of the rollout; row t is the state after t actions",
+    "action": "the action taken in this state (null in the rollout's last state)",
+    "oracle_distance": "the env's distance from this state to the goal",
+    "is_success": "this state reached the goal (the rollout stops there)",
+}
 
 
 @dataclass(frozen=True, order=True)
@@ -101,10 +164,43 @@ def _check_name(kind: str, value: str) -> str:
     return value
 
 
-def df_to_parquet_bytes(df: pd.DataFrame) -> bytes:
+def df_to_parquet_bytes(df: pd.DataFrame, metadata: dict | None = None) -> bytes:
+    """The frame as Parquet; ``metadata`` (JSON-able) goes into the schema metadata
+    under ``gear``, beside pandas' own."""
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if metadata is not None:
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), METADATA_KEY: json.dumps(metadata, sort_keys=True).encode()})
     buf = io.BytesIO()
-    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), buf, compression="zstd")
+    pq.write_table(table, buf, compression="zstd")
     return buf.getvalue()
+
+
+def file_metadata(source) -> dict | None:
+    """The ``gear`` metadata of a Parquet file (bytes, a path or a ``pyarrow.Schema``);
+    None for a file written before it existed."""
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        source = pa.BufferReader(source)
+    schema = source if isinstance(source, pa.Schema) else pq.read_schema(source)
+    raw = (schema.metadata or {}).get(METADATA_KEY)
+    return None if raw is None else json.loads(raw)
+
+
+def column_meanings(columns, env_facts: dict | None, fixed: dict[str, str]) -> dict[str, str]:
+    """What each of ``columns`` means: ``fixed`` for the named ones; state columns
+    (``obs_2``) say which dimension they hold and in which unit (from the env's facts)."""
+    names = (env_facts or {}).get("state_names") or []
+    units = (env_facts or {}).get("state_units") or []
+    out = {}
+    for col in columns:
+        m = _STATE_COLUMN_RE.match(str(col))
+        if col in fixed:
+            out[col] = fixed[col]
+        elif m:
+            k = int(m.group(2))
+            dim = f"{names[k]} ({units[k]})" if k < len(names) and k < len(units) else f"dimension {k}"
+            out[col] = f"{STATE_PREFIXES[m.group(1)]}: {dim}"
+    return out
 
 
 def parquet_bytes_to_df(data: bytes) -> pd.DataFrame:
@@ -125,6 +221,7 @@ class RunStore:
         self._seen_label_keys: set[str] = set()  # label shards already read (shards are immutable)
         self._known_label_ids: set[str] = set()  # the ids in them
         self._shard_paths: dict[ShardKey, str] = {}  # shard key -> its path, as found so far
+        self._env_facts: tuple[str | None, dict | None] | None = None  # (env, its facts), once run.json names them
 
     # ---- run state ----------------------------------------------------------------
     def path_of(self, key: str) -> str:
@@ -147,6 +244,35 @@ class RunStore:
 
     def write_state(self, state: dict) -> None:
         self.store.put_bytes(f"{self.base}/run.json", json.dumps(state, indent=2, sort_keys=True).encode())
+
+    # ---- file metadata ------------------------------------------------------------------
+    def env_facts(self) -> tuple[str | None, dict | None]:
+        """(env, the env's facts) of this run, from run.json (read once; (None, None)
+        while there is no readable run.json). The facts are this code's (``envs``), or
+        run.json's own copy for an env this code does not have."""
+        if self._env_facts is not None:
+            return self._env_facts
+        try:
+            state = self.read_state()
+        except CorruptFileError:  # the metadata is descriptive: it never stops a write
+            state = None
+        env = (state or {}).get("env") or (state or {}).get("config", {}).get("env")
+        if env is None:
+            return None, None
+        try:
+            from envs import env_spec
+
+            facts = env_spec(env).facts()
+        except (ValueError, ImportError):
+            facts = state.get("env_spec")
+        self._env_facts = (env, facts)
+        return self._env_facts
+
+    def file_metadata(self, kind: str, columns, fixed: dict[str, str], **extra) -> dict:
+        """The ``gear`` schema metadata of a file of ``kind`` with ``columns``."""
+        env, facts = self.env_facts()
+        return {"format": METADATA_FORMAT, "kind": kind, "run_id": self.run_id, "env": env, "env_spec": facts,
+                "columns": column_meanings(columns, facts, fixed), "code_version": code_version(), **extra}
 
     # ---- trajectory shards -----------------------------------------------------------
     def shard_key(self, key: ShardKey) -> str:
@@ -179,7 +305,9 @@ class RunStore:
         if self.has_shard(key):
             raise FileExistsError(f"shard {key} of run {self.run_id} exists already; shards are immutable")
         path = self._new_shard_path(key)
-        self.store.put_bytes(path, df_to_parquet_bytes(df))
+        meta = self.file_metadata("trajectories", df.columns, TRAJECTORY_COLUMNS, round=int(key.round),
+                                  collector=int(key.collector))
+        self.store.put_bytes(path, df_to_parquet_bytes(df, meta))
         self._shard_paths[key] = path
         return path
 
@@ -198,7 +326,8 @@ class RunStore:
     # ---- comparison requests ---------------------------------------------------------
     def write_request(self, request_id: str, pairs: pd.DataFrame) -> str:
         key = f"{self.base}/requests/{_check_name('request id', request_id)}.parquet"
-        self.store.put_bytes(key, df_to_parquet_bytes(pairs))
+        meta = self.file_metadata("requests", pairs.columns, LABEL_COLUMN_MEANINGS, request_id=request_id)
+        self.store.put_bytes(key, df_to_parquet_bytes(pairs, meta))
         return key
 
     def request_ids(self) -> list[str]:
@@ -222,7 +351,8 @@ class RunStore:
         key = f"{self.base}/labels/{_check_name('label shard name', name)}.parquet"
         if self.store.exists(key):
             raise FileExistsError(f"label shard {name!r} exists already in run {self.run_id}")
-        self.store.put_bytes(key, df_to_parquet_bytes(fresh[list(LABEL_COLUMNS)]))
+        meta = self.file_metadata("labels", LABEL_COLUMNS, LABEL_COLUMN_MEANINGS, name=name)
+        self.store.put_bytes(key, df_to_parquet_bytes(fresh[list(LABEL_COLUMNS)], meta))
         self._seen_label_keys.add(key)
         self._known_label_ids.update(fresh["label_id"])
         return key
@@ -261,6 +391,33 @@ class RunStore:
         except (pa.ArrowException, OSError, ValueError) as exc:
             raise CorruptFileError(_kind_of(key), self.path_of(key), exc, move_aside_hint(self.path_of(key), _consequence_of(key))) from None
 
+    # ---- evaluation rollouts -----------------------------------------------------------
+    def evaluation_key(self, round_index: int) -> str:
+        return f"{self.base}/evaluations/eval-{int(round_index):06d}.parquet"
+
+    def has_evaluation(self, round_index: int) -> bool:
+        return self.store.exists(self.evaluation_key(round_index))
+
+    def evaluation_rounds(self) -> list[int]:
+        """The rounds whose evaluation rollouts are stored."""
+        return sorted(int(m.group(1)) for k in self.store.list(f"{self.base}/evaluations/")
+                      if (m := _EVAL_RE.search(k)))
+
+    def write_evaluation(self, round_index: int, rollouts: pd.DataFrame, **extra) -> str:
+        """Stores round ``round_index``'s evaluation rollouts (once: they are immutable);
+        ``extra`` goes into the file's metadata."""
+        key = self.evaluation_key(round_index)
+        if self.store.exists(key):
+            raise FileExistsError(f"the evaluation of round {round_index} of run {self.run_id} exists already; "
+                                  "evaluation rollouts are immutable")
+        meta = self.file_metadata("evaluations", rollouts.columns, EVALUATION_COLUMNS, round=int(round_index), **extra)
+        self.store.put_bytes(key, df_to_parquet_bytes(rollouts, meta))
+        return key
+
+    def read_evaluation(self, round_index: int) -> pd.DataFrame:
+        """Round ``round_index``'s evaluation rollouts (read once per process)."""
+        return self._read_immutable(self.evaluation_key(round_index))
+
     # ---- task and round records ------------------------------------------------------
     def record_key(self, name: str) -> str:
         return f"{self.base}/records/{_check_name('record name', name)}.json"
@@ -292,7 +449,8 @@ class RunStore:
 
 def _kind_of(key: str) -> str:
     folder = key.rsplit("/", 2)[-2]
-    return {"trajectories": "trajectory shard", "labels": "label shard", "requests": "comparison request"}.get(folder, "file")
+    return {"trajectories": "trajectory shard", "labels": "label shard", "requests": "comparison request",
+            "evaluations": "evaluation rollouts file"}.get(folder, "file")
 
 
 def _consequence_of(key: str) -> str:
@@ -301,6 +459,7 @@ def _consequence_of(key: str) -> str:
         "trajectories": "the run goes on without that shard's steps (a round not completed yet collects it again)",
         "labels": "the run goes on without those labels",
         "requests": "the round's comparisons are asked again if the round is not completed yet",
+        "evaluations": "the run goes on without that evaluation's rollouts (its metrics are kept in MLflow)",
     }.get(folder, "the run goes on without it")
 
 

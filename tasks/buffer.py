@@ -1,4 +1,5 @@
-"""Reading the trajectory buffer and building trajectory shards (frames <-> arrays)."""
+"""Reading the trajectory buffer and building trajectory shards and evaluation
+rollout files (frames <-> arrays)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from gear_core.evaluation import EvaluationResult
 from infra.shards import RunStore, ShardKey, state_columns
 
 
@@ -51,6 +53,33 @@ def shard_frame(run_id: str, key: ShardKey, out: dict[str, np.ndarray], state_di
         "policy_round": np.full(n, policy_round, dtype=np.int64),
     })
     return pd.DataFrame(cols)
+
+
+def evaluation_frame(run_id: str, round_index: int, env_steps: int, results: dict[str, EvaluationResult]) -> pd.DataFrame:
+    """One row a visited state of every rollout of ``results`` (mode -> result, e.g.
+    ``{"sampled": ..., "greedy": ...}``): the state after ``t`` actions, the goal, the
+    action taken there (null in the last state), its oracle distance and success."""
+    frames = []
+    for mode, result in results.items():
+        for e, states in enumerate(result.trajectories):
+            n, d = states.shape
+            cols: dict[str, object] = {
+                "run_id": np.full(n, run_id, dtype=object),
+                "round": np.full(n, round_index, dtype=np.int64),
+                "env_steps": np.full(n, env_steps, dtype=np.int64),
+                "mode": np.full(n, mode, dtype=object),
+                "episode": np.full(n, e, dtype=np.int64),
+                "t": np.arange(n, dtype=np.int64),
+            }
+            for k, name in enumerate(state_columns("obs", d)):
+                cols[name] = states[:, k]
+            for k, name in enumerate(state_columns("goal", d)):
+                cols[name] = np.full(n, result.goal[k], dtype=np.float64)
+            cols["action"] = pd.array(list(result.actions[e]) + [None], dtype="Int64")
+            cols["oracle_distance"] = result.distances[e]
+            cols["is_success"] = result.reached[e]
+            frames.append(pd.DataFrame(cols))
+    return pd.concat(frames, ignore_index=True)
 
 
 def frame_states(df: pd.DataFrame, prefix: str, state_dim: int) -> np.ndarray:

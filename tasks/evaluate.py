@@ -1,5 +1,6 @@
 """The ``evaluate`` task: load the round's policy checkpoint, roll it out from rho_0
-commanding the task goal (EARL protocol), log the result and the checkpoints to MLflow."""
+commanding the task goal (EARL protocol), store every rollout
+(``runs/<id>/evaluations/eval-<round>.parquet``), log the result and the checkpoints to MLflow."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
 from infra.tracking import log_bytes
 from infra.video import encode_webm, image_strip_png
+from tasks.buffer import evaluation_frame
 from tasks.context import RunContext, configure_torch
 from tasks.models import latest_key, load_latest_policy
 from tasks.records import record_name, write_metrics_record
@@ -36,10 +38,15 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
     result = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng,
                              temperature=ctx.config.eval_temperature)
     metrics = result.as_metrics()
+    rollouts = {"greedy": result}
     if ctx.config.eval_temperature > 0:
         greedy = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng, temperature=0.0)
         metrics["eval_greedy_success_rate"] = greedy.success_rate
         metrics["eval_greedy_success_low"], metrics["eval_greedy_success_high"] = greedy.success_interval
+        rollouts = {"sampled": result, "greedy": greedy}
+    if log_artifacts and not ctx.store.has_evaluation(round_index):  # a rerun after a crash wrote it already
+        ctx.store.write_evaluation(round_index, evaluation_frame(ctx.run_id, round_index, env_steps, rollouts),
+                                   env_steps=int(env_steps), temperature=float(ctx.config.eval_temperature))
     if log_artifacts:
         client = ctx.mlflow
         for kind in ("policy", "proximity", "density"):

@@ -1,0 +1,58 @@
+"""Which code wrote something: the package version and, in a git checkout, the commit.
+
+``code_version()`` is computed once per process (two quick ``git`` calls at most, none
+when git or the checkout is missing) and is safe to call anywhere: shards, label files,
+``run.json`` and MLflow tags can all carry the same answer.
+"""
+
+from __future__ import annotations
+
+import functools
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+PACKAGE = "gear-pipeline"
+SOURCE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding infra/, tasks/, ...
+GIT_TIMEOUT_S = 5.0
+
+
+def code_version() -> dict:
+    """``{"package_version", "git_commit", "git_dirty"}`` of the running code.
+
+    ``git_commit`` is the checkout's HEAD and ``git_dirty`` whether tracked files differ
+    from it, both None when the code is not run from a git checkout of its own (an
+    installed wheel, a copy without ``.git``, no git on the PATH). A fresh dict each
+    call; the values are read once per process."""
+    return dict(_code_version())
+
+
+@functools.lru_cache(maxsize=1)
+def _code_version() -> tuple[tuple[str, object], ...]:
+    try:
+        package_version: str | None = metadata.version(PACKAGE)
+    except metadata.PackageNotFoundError:
+        package_version = None
+    commit, dirty = _git_state(SOURCE_ROOT)
+    return (("package_version", package_version), ("git_commit", commit), ("git_dirty", dirty))
+
+
+def _git(root: Path, *args: str) -> str | None:
+    try:
+        done = subprocess.run(["git", "--no-optional-locks", "-C", str(root), *args], capture_output=True,
+                              text=True, timeout=GIT_TIMEOUT_S, check=False)
+    except (OSError, subprocess.SubprocessError):  # no git, or it hung
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def _git_state(root: Path) -> tuple[str | None, bool | None]:
+    """(HEAD commit, dirty) of the checkout whose top level is ``root``; (None, None) if
+    ``root`` is not the top of a git checkout (the code lives inside another repository,
+    e.g. a venv in someone's project, is not this code's checkout)."""
+    out = _git(root, "rev-parse", "--show-toplevel", "HEAD")
+    lines = (out or "").split()
+    if len(lines) != 2 or Path(lines[0]).resolve() != root.resolve():
+        return None, None
+    status = _git(root, "status", "--porcelain", "--untracked-files=no")
+    return lines[1], None if status is None else bool(status.strip())
