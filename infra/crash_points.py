@@ -35,6 +35,8 @@ CRASH_POINTS = (
     "train_proximity.after_checkpoint",
     "train_policy.after_checkpoint",
     "evaluate.before_record",            # evaluated and artifacts logged, the record not written
+    "publish.after_model",               # the policy logged as an MLflow Model, not registered
+    "publish.before_record",             # registered and tagged, the choice not recorded
     "round.after_record",                # the round's metrics recorded, not logged
     "round.after_metrics",               # logged to MLflow, run.json not advanced
     "round.after_state",                 # run.json advanced

@@ -5,7 +5,8 @@ Compared: every trajectory shard, checkpoint and comparison request (bytes), the
 (every column but ``created_at``, the wall-clock time of the answer), and the MLflow
 metric histories: every key at every step exactly once, with equal values except the
 wall-clock timings (``wall_seconds``, ``time_*``), whose presence is still compared.
-Also: exactly one MLflow run per run id, and its status.
+Also: exactly one MLflow run per run id, and its status; the logged policy models and
+registry versions (one per evaluated round) and the deployable-checkpoint tags.
 """
 
 from __future__ import annotations
@@ -65,6 +66,20 @@ def metric_histories(tracking_uri: str, mlflow_run_id: str) -> dict[str, list[tu
     return {k: sorted((m.step, m.value) for m in client.get_metric_history(mlflow_run_id, k)) for k in keys}
 
 
+def published(tracking_uri: str, mlflow_run_id: str, run_id: str) -> dict[str, list]:
+    """What the run published: its logged policy models and registry versions (by the
+    round they came from) and its deployable-checkpoint tags."""
+    client = client_for(tracking_uri)
+    run = client.get_run(mlflow_run_id)
+    models = client.search_logged_models([run.info.experiment_id],
+                                         filter_string=f"tags.`gear.run_id` = '{run_id}'", max_results=1000)
+    versions = client.search_model_versions(f"tags.`gear.run_id` = '{run_id}'")
+    return {"logged models": sorted((int(m.tags["gear.round"]), str(m.status)) for m in models),
+            "model versions": sorted((v.name, int(v.tags["gear.round"])) for v in versions),
+            "deployable tags": sorted((k, v) for k, v in run.data.tags.items()
+                                      if k.startswith("gear.deployable_") and k != "gear.deployable_model_uri")}
+
+
 def diff_runs(data_a: str, data_b: str, run_id: str, endpoint_url: str | None = None) -> RunDiff:
     """Run ``run_id`` under data dir ``data_a`` against the same run id under ``data_b``."""
     out = RunDiff()
@@ -82,7 +97,7 @@ def diff_runs(data_a: str, data_b: str, run_id: str, endpoint_url: str | None = 
         out.differences.append(f"labels differ ({len(la)} vs {len(lb)} rows)")
     out.files_compared += len(a.label_keys())
     sa, sb = a.read_state(), b.read_state()
-    histories = []
+    histories, publications = [], []
     for state, data in ((sa, data_a), (sb, data_b)):
         runs = mlflow_runs(state["tracking_uri"], run_id)
         if len(runs) != 1:
@@ -91,6 +106,10 @@ def diff_runs(data_a: str, data_b: str, run_id: str, endpoint_url: str | None = 
         if status != "FINISHED":
             out.differences.append(f"the MLflow run under {data} is {status}, not FINISHED")
         histories.append(metric_histories(state["tracking_uri"], state["mlflow_run_id"]))
+        publications.append(published(state["tracking_uri"], state["mlflow_run_id"], run_id))
+    for what in publications[0]:
+        if publications[0][what] != publications[1][what]:
+            out.differences.append(f"{what}: {publications[0][what]} vs {publications[1][what]}")
     ha, hb = histories
     for key in sorted(set(ha) | set(hb)):
         pa, pb = ha.get(key, []), hb.get(key, [])

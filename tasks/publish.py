@@ -17,6 +17,7 @@ from prefect.cache_policies import NO_CACHE
 
 from infra.checkpoints import policy_to_bytes
 from infra.corruption import never_retry_corruption
+from infra.crash_points import crash_point
 from infra.mlflow_models import PolicyModelInfo, log_policy_model, register_deployable, registered_model_name
 from tasks.context import RunContext
 from tasks.models import latest_key, load_latest_policy
@@ -75,6 +76,7 @@ def publish_policy(ctx: RunContext, round_index: int, env_steps: int, metrics: d
     acting = policy_to_bytes(policy, None, ctx.config.env, ctx.config.policy, int(ck["seed"]))
     model_id = log_policy_model(client, info, acting, ctx.spec.state_dim, ctx.config.eval_temperature,
                                 model_requirements())
+    crash_point("publish.after_model")
     low = float(metrics.get("eval_success_low", 0.0))
     deployable = previous_deployable(ctx, round_index)
     if is_better(low, deployable):
@@ -86,6 +88,7 @@ def publish_policy(ctx: RunContext, round_index: int, env_steps: int, metrics: d
         for key, value in (("checkpoint", checkpoint), ("round", round_index), ("env_steps", int(env_steps)),
                            ("success_low", f"{low:.4f}"), ("model_uri", deployable["model_uri"])):
             client.set_tag(ctx.mlflow_run_id, f"gear.deployable_{key}", str(value))
+    crash_point("publish.before_record")
     record = {"model_id": model_id, "deployable": deployable, "time_publish_s": time.perf_counter() - started}
     ctx.store.write_record(name, record)
     return record

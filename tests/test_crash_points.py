@@ -2,12 +2,12 @@
 
 One short Four Rooms run (2 rounds, oracle labels, the GEAR method: every task of the
 DAG) is killed by SIGKILL at each named crash point in turn (``infra.crash_points``:
-each point fires once, so the run is killed once per point, 17 times), each time
+each point fires once, so the run is killed once per point, 19 times), each time
 resumed by a fresh process from what storage and MLflow hold; then it must equal an
 uninterrupted run of the same seed: the same shards, checkpoints, requests and labels,
 every MLflow metric at every step exactly once with the same values, one FINISHED
 MLflow run. The processes are forked from one driver (``tests/crash_runner.py``) so
-that 18 starts cost 18 runs, not 18 interpreter start-ups.
+that 20 starts cost 20 runs, not 20 interpreter start-ups.
 """
 
 import json
