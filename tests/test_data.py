@@ -80,7 +80,10 @@ def test_an_env_spec_with_the_wrong_number_of_names_is_refused():
 def test_code_version_names_this_checkout_once_per_process(tmp_path, monkeypatch):
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     found = code_version()
-    assert found["package_version"] == "0.1.0" and found["git_commit"] == head and isinstance(found["git_dirty"], bool)
+    from importlib.metadata import version
+
+    assert found["package_version"] == version("gear-pipeline") and found["git_commit"] == head
+    assert isinstance(found["git_dirty"], bool)
     found["git_commit"] = "changed by a caller"
     hits = _code_version.cache_info().hits
     assert code_version()["git_commit"] == head and _code_version.cache_info().hits == hits + 1  # no second git call
