@@ -47,7 +47,12 @@ class PolicyConfig:
     among the ways the data got from s to g, the quicker ones count more (the
     discounted relabelling weight of weighted GCSL, Yang et al. 2022). demo_fraction:
     the share of each batch that starts at a teleoperated (warm-start demo) step, so
-    the demos keep their weight as exploration fills the buffer (0: rows uniform)."""
+    the demos keep their weight as exploration fills the buffer (0: rows uniform).
+    blocked_weight: weight of the blocked-move term: for stored steps that did not move
+    the robot, -log(1 - pi(a_blocked | s, g)) for goals g drawn from the buffer's
+    states, so no goal's most likely action at s is a move that goes nowhere (0: off;
+    blocked steps are never relabelled as a way to reach a goal either way).
+    blocked_batch_size: blocked steps in each update's blocked-move term."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -58,8 +63,12 @@ class PolicyConfig:
     ema_decay: float = 0.995
     relabel_discount: float = 0.97
     demo_fraction: float = 0.0
+    blocked_weight: float = 1.0
+    blocked_batch_size: int = 64
 
     def __post_init__(self) -> None:
+        if not self.blocked_weight >= 0.0:
+            raise ValueError(f"PolicyConfig.blocked_weight must be >= 0, got {self.blocked_weight}")
         if not 0.0 <= self.demo_fraction < 1.0:
             raise ValueError(f"PolicyConfig.demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 < self.relabel_discount <= 1.0:
@@ -67,7 +76,8 @@ class PolicyConfig:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"PolicyConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         _positive("PolicyConfig", lr=self.lr, batch_size=self.batch_size, grad_clip=self.grad_clip,
-                  updates_per_round=self.updates_per_round, relabel_window=self.relabel_window)
+                  updates_per_round=self.updates_per_round, relabel_window=self.relabel_window,
+                  blocked_batch_size=self.blocked_batch_size)
 
 
 @dataclass(frozen=True)
@@ -121,7 +131,10 @@ class ExplorationConfig:
     whenever the density says it is reachable from where the robot is.
     episode_length: steps one goal is commanded before it flips; 0 takes the env's.
     cut_stalled: after a stop, the ``stop_window - 1`` steps that led to it are not
-        stored (the GEAR code's cut)."""
+        stored (the GEAR code's cut).
+    keep_blocked: steps that did not move the robot (next state == state: a push into a
+        wall, the no-op) are stored too, cut or not, so the policy learns those moves go
+        nowhere (issue 15); off, they are dropped (the GEAR code)."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -133,6 +146,7 @@ class ExplorationConfig:
     goal_as_candidate: bool = False
     episode_length: int = 0
     cut_stalled: bool = True
+    keep_blocked: bool = True
 
     def __post_init__(self) -> None:
         if self.episode_length < 0:

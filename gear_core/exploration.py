@@ -13,8 +13,13 @@ The policy is commanded the sub-goal. When it "stops" (moved less than the env's
 threshold over the last ``stop_window`` steps) it takes H random actions, and the last
 ``stop_window - 1`` steps before the stop are not stored (the GEAR code's cut: steps
 that went nowhere, e.g. turning back and forth, would otherwise be relabelled as the way
-to wherever the robot went next). Steps that did not move the robot are not stored
-either (redundant states).
+to wherever the robot went next). Steps that did not move the robot (a push straight
+into a wall, the no-op) are stored when ``keep_blocked`` (the default), cut or not, and
+recognised on read by ``next_state == state`` (``relabel.remove_stationary``): they are
+no way to reach another state, so they are never relabelled as one, but they teach the
+policy that the move goes nowhere (``policy.train_policy``'s blocked-move term); without
+them the policy never sees a blocked move and its most likely action can be exactly that
+move, forever (issue 15). Off, they are not stored (the GEAR code's redundant states).
 
 Everything the loop needs comes in as arguments (env, models, candidates, rng); it
 returns the steps it took as arrays plus the carry to continue from next time.
@@ -28,6 +33,7 @@ from typing import Protocol
 import numpy as np
 
 from gear_core.config import ExplorationConfig
+from gear_core.relabel import remove_stationary
 from gear_core.subgoals import sample_subgoal
 
 
@@ -63,6 +69,7 @@ class ExplorationStats:
     episodes: int = 0
     steps_taken: int = 0
     steps_stored: int = 0
+    steps_blocked: int = 0  # of those stored, the steps that did not move the robot
 
     @staticmethod
     def total(parts: list["ExplorationStats"]) -> "ExplorationStats":
@@ -84,6 +91,7 @@ class ExplorationStats:
             "task_goals_reached": float(self.goals_reached),
             "episodes": float(self.episodes),
             "fraction_steps_stored": ratio(self.steps_stored, self.steps_taken),
+            "fraction_steps_blocked": ratio(self.steps_blocked, self.steps_taken),
         }
 
 
@@ -106,13 +114,18 @@ class _Recorder:
         for i in range(max(0, len(self.stalled) - n), len(self.stalled)):
             self.stalled[i] = True
 
-    def finish(self, stats: ExplorationStats) -> dict[str, np.ndarray]:
-        """The steps to store: those that moved the robot and were not cut as stalled
-        (``stats`` gets the counts)."""
+    def finish(self, stats: ExplorationStats, keep_blocked: bool = False) -> dict[str, np.ndarray]:
+        """The steps to store: those that moved the robot and were not cut as stalled,
+        and with ``keep_blocked`` every step that did not move it (``stats`` gets the
+        counts)."""
         out = self.arrays()
-        keep = (np.linalg.norm(out["next_state"] - out["state"], axis=-1) > 1e-9) & ~np.asarray(self.stalled, dtype=bool)
+        moved = remove_stationary(out["state"], out["next_state"])
+        keep = moved & ~np.asarray(self.stalled, dtype=bool)
+        if keep_blocked:
+            keep |= ~moved
         stats.steps_taken = len(keep)
         stats.steps_stored = int(keep.sum())
+        stats.steps_blocked = int((keep & ~moved).sum())
         return {k: v[keep] for k, v in out.items()}
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -248,4 +261,4 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
         carry.direction ^= 1
         carry.episode += 1
         stats.episodes += 1
-    return rec.finish(stats), carry, stats
+    return rec.finish(stats, keep_blocked=config.keep_blocked), carry, stats

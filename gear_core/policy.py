@@ -8,7 +8,7 @@ from torch import nn
 
 from gear_core.config import PolicyConfig
 from gear_core.networks import GoalConditionedMLP, as_tensor
-from gear_core.relabel import mixed_hindsight_indices, relabel_batch, stream_ends
+from gear_core.relabel import mixed_hindsight_indices, relabel_batch, remove_stationary, stream_ends
 
 
 class GoalPolicy(nn.Module):
@@ -48,6 +48,29 @@ def relabel_loss(logits: torch.Tensor, actions: torch.Tensor, steps_ahead: np.nd
     return (w * ce).sum() / w.sum()
 
 
+def blocked_loss(logits: torch.Tensor, blocked_actions: torch.Tensor) -> torch.Tensor:
+    """Mean of -log(1 - pi(a_blocked | s, g)): pushes down, for whatever goal, the
+    probability of a move that did not change the state (unlikelihood; its gradient
+    vanishes once the move is unlikely). Computed as logsumexp(all) - logsumexp(others)."""
+    others = logits.masked_fill(nn.functional.one_hot(blocked_actions, logits.shape[-1]).bool(), float("-inf"))
+    return (torch.logsumexp(logits, dim=-1) - torch.logsumexp(others, dim=-1)).mean()
+
+
+@torch.no_grad()
+def blocked_mode_rate(policy: GoalPolicy, states: np.ndarray, blocked_actions: np.ndarray, goals: np.ndarray) -> float:
+    """The detector of a policy stuck on blocked moves: the fraction of (state, goal)
+    whose most likely action is the move recorded as going nowhere from that state (the
+    greedy policy there takes it, and stays, forever)."""
+    logits = policy.logits(as_tensor(np.atleast_2d(states)), as_tensor(np.atleast_2d(goals)))
+    return float((logits.argmax(-1).numpy() == np.asarray(blocked_actions)).mean())
+
+
+def split_blocked(states: np.ndarray, next_states: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices of the steps that moved the robot and of those that did not."""
+    moved = remove_stationary(states, next_states, tol)
+    return np.flatnonzero(moved), np.flatnonzero(~moved)
+
+
 @torch.no_grad()
 def ema_update(target: nn.Module, source: nn.Module, decay: float) -> None:
     """target <- decay * target + (1 - decay) * source, parameter by parameter."""
@@ -58,12 +81,25 @@ def ema_update(target: nn.Module, source: nn.Module, decay: float) -> None:
 def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: np.ndarray, actions: np.ndarray,
                  next_states: np.ndarray, stream_ids: np.ndarray, config: PolicyConfig,
                  rng: np.random.Generator, ema: GoalPolicy | None = None,
-                 teleop: np.ndarray | None = None) -> dict[str, float]:
+                 teleop: np.ndarray | None = None, blocked_states: np.ndarray | None = None,
+                 blocked_actions: np.ndarray | None = None) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
     ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
-    at one of them. Returns the mean loss and the accuracy on the last batches."""
+    at one of them. With ``blocked_states`` / ``blocked_actions`` (steps that did not
+    move the robot, kept out of the relabelled rows) and ``config.blocked_weight`` > 0,
+    each step adds ``blocked_weight`` times the blocked-move term on a batch of them,
+    each with a goal drawn from ``next_states``. Returns the mean loss and the accuracy
+    on the last batches and, with blocked steps, the mean probability the policy gave
+    the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
+    (the moving average with ``ema``) on up to 512 of them, whatever the weight."""
     ends = stream_ends(stream_ids)
+    use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
+                   and config.blocked_weight > 0)
+    if use_blocked:
+        bs_t = as_tensor(blocked_states)
+        ba_t = torch.as_tensor(np.array(blocked_actions, dtype=np.int64))
+    blocked_p = []
     demo_rows = np.flatnonzero(teleop) if teleop is not None else np.zeros(0, dtype=np.int64)
     s_t = as_tensor(states)
     ns_t = as_tensor(next_states)
@@ -74,8 +110,18 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         t1, t2 = mixed_hindsight_indices(ends, config.relabel_window, config.batch_size, rng, demo_rows,
                                          config.demo_fraction)
         t1_t = torch.as_tensor(t1)
-        logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
-        loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
+        if use_blocked:  # one forward pass for both terms
+            b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
+            g = torch.as_tensor(rng.integers(0, len(ns_t), size=config.blocked_batch_size))
+            both = policy.logits(torch.cat([s_t[t1_t], bs_t[b]]), torch.cat([ns_t[torch.as_tensor(t2)], ns_t[g]]))
+            logits, b_logits = both[: len(t1)], both[len(t1):]
+            loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
+            loss = loss + config.blocked_weight * blocked_loss(b_logits, ba_t[b])
+            with torch.no_grad():
+                blocked_p.append(torch.softmax(b_logits, -1).gather(1, ba_t[b][:, None]).mean().item())
+        else:
+            logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
+            loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
@@ -86,7 +132,15 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         accs.append((logits.argmax(-1) == a_t[t1_t]).float().mean().item())
     policy.eval()
     k = max(1, len(losses) // 10)
-    return {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
+    out = {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
+    if blocked_p:
+        out["policy_blocked_prob"] = float(np.mean(blocked_p[-k:]))
+    if blocked_actions is not None and len(blocked_actions) and len(next_states):
+        n = min(512, len(blocked_actions))
+        b, g = rng.integers(0, len(blocked_actions), n), rng.integers(0, len(next_states), n)
+        out["policy_blocked_is_mode"] = blocked_mode_rate(ema if ema is not None else policy, blocked_states[b],
+                                                          blocked_actions[b], next_states[g])
+    return out
 
 
-__all__ = ["GoalPolicy", "train_policy", "relabel_batch"]
+__all__ = ["GoalPolicy", "train_policy", "relabel_batch", "blocked_mode_rate", "split_blocked"]

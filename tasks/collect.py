@@ -9,6 +9,7 @@ import numpy as np
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from gear_core.relabel import remove_stationary
 from gear_core.exploration import ExplorationStats, ExplorerCarry, demonstrate, explore
 from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
@@ -78,7 +79,10 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
         policy = load_latest_policy(ctx, upto_round=acted_with)
         proximity = load_latest_proximity(ctx, upto_round=acted_with) if c.uses_labels else None
         density = load_latest_density(ctx, upto_round=acted_with) if c.uses_density else None
-        candidates = load_buffer(store, spec.state_dim, upto_round=acted_with, keep_demos=c.demos > 0).next_states
+        buf = load_buffer(store, spec.state_dim, upto_round=acted_with, keep_demos=c.demos > 0)
+        # sub-goal candidates: the states reached; a step that did not move (kept for the
+        # policy's blocked-move term) would only count its state twice
+        candidates = buf.next_states[remove_stationary(buf.states, buf.next_states)]
     demo, demo_metrics = None, {}
     if round_index == 0 and c.demos:
         demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)

@@ -16,7 +16,8 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from gear_core.density import TabularDensity
-from gear_core.policy import GoalPolicy, train_policy as gcsl_train
+from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
+from gear_core.relabel import remove_stationary
 from gear_core.proximity import ProximityModel, train_proximity as bt_train
 from infra.checkpoints import density_to_bytes, policy_to_bytes, proximity_to_bytes
 from infra.corruption import never_retry_corruption
@@ -58,9 +59,12 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     buf: Buffer = load_buffer(store, spec.state_dim, upto_round=round_index, keep_demos=c.demos > 0)
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
-    metrics = gcsl_train(policy, optimizer, buf.states, buf.actions, buf.next_states, buf.stream_ids, c.policy, rng,
-                         ema=ema, teleop=buf.teleop)
+    moved, blocked = split_blocked(buf.states, buf.next_states)  # steps that did not move: never relabelled
+    metrics = gcsl_train(policy, optimizer, buf.states[moved], buf.actions[moved], buf.next_states[moved],
+                         buf.stream_ids[moved], c.policy, rng, ema=ema, teleop=buf.teleop[moved],
+                         blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked])
     metrics["buffer_rows"] = float(len(buf))
+    metrics["buffer_blocked_rows"] = float(len(blocked))
     metrics["time_train_policy_s"] = time.perf_counter() - started
     metrics = write_metrics_record(store, record, metrics)
     store.store.put_bytes(key, policy_to_bytes(policy, optimizer, c.env, c.policy, ctx.seed_for("policy-init", 0),
@@ -117,8 +121,9 @@ def train_density(ctx: RunContext, round_index: int) -> dict:
     added = 0
     for k in new:
         df = store.read_shard(k)
-        added += density.add_streams(frame_states(df, "obs", spec.state_dim), frame_states(df, "next_obs", spec.state_dim),
-                                     stream_ids(df), c.density.window)
+        s, ns = frame_states(df, "obs", spec.state_dim), frame_states(df, "next_obs", spec.state_dim)
+        moved = remove_stationary(s, ns)  # steps that did not move the robot reach nothing: not counted
+        added += density.add_streams(s[moved], ns[moved], stream_ids(df)[moved], c.density.window)
     metrics = write_metrics_record(store, record, {
         "density_pairs": float(density.total_pairs), "density_cell_pairs": float(len(density.keys)),
         "density_pairs_added": float(added), "time_train_density_s": time.perf_counter() - started})

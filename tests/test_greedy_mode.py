@@ -1,0 +1,131 @@
+"""Issue 15: the policy's mode. Steps that did not move the robot are stored, kept out of
+the hindsight relabelling, and train the policy that those moves go nowhere; a policy
+whose most likely action is a blocked move is detected and trained away."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from envs import make_env
+from gear_core.config import ExplorationConfig, NetworkConfig, PolicyConfig
+from gear_core.exploration import ExplorerCarry, explore
+from gear_core.policy import GoalPolicy, blocked_loss, blocked_mode_rate, split_blocked, train_policy
+
+WEST = 5  # Four Rooms: action 5 is W
+WALL_START = np.array([0.3, -0.5])  # bottom-right room; W runs into the wall x=0, y in [-0.6, -0.4]
+
+
+class _PushWest:
+    """A policy that only knows one move, W: from WALL_START it reaches the wall and pushes
+    into it for ever."""
+
+    def act(self, states, goals, rng, temperature=0.0):
+        return np.full(len(np.atleast_2d(states)), WEST, dtype=int)
+
+
+def _explore_against_the_wall(keep_blocked: bool, n: int = 400):
+    """The W-pushing policy from WALL_START, 5 random steps after each stop."""
+    env = make_env("four_rooms")
+    env.reset(seed=0, options={"state": WALL_START})
+    cfg = ExplorationConfig(random_steps=5, epsilon=0.0, stop_window=10, keep_blocked=keep_blocked)
+    return explore(env, n, "gcsl", _PushWest(), None, None, 5.0, None, cfg, np.random.default_rng(0), ExplorerCarry())
+
+
+def test_blocked_steps_are_stored_and_recognised_by_their_state():
+    kept, _, st_kept = _explore_against_the_wall(True)
+    dropped, _, st_dropped = _explore_against_the_wall(False)
+    moved, blocked = split_blocked(kept["state"], kept["next_state"])
+    assert st_kept.steps_blocked == len(blocked) > 50  # the push into the wall, every time it stops there
+    assert (kept["action"][blocked][~kept["random"][blocked]] == WEST).all()
+    # at the wall x = 0 (or, once random steps took it through the door, the arena's west edge)
+    assert np.isin(kept["state"][blocked][~kept["random"][blocked], 0].round(6), [0.05, -0.6]).all()
+    # what moved is stored exactly as without them (the same steps were taken: same rng)
+    assert st_kept.steps_taken == st_dropped.steps_taken
+    np.testing.assert_array_equal(kept["state"][moved], dropped["state"])
+    np.testing.assert_array_equal(kept["action"][moved], dropped["action"])
+    assert st_dropped.steps_blocked == 0 and len(split_blocked(dropped["state"], dropped["next_state"])[1]) == 0
+    assert st_kept.as_metrics()["fraction_steps_blocked"] == pytest.approx(len(blocked) / st_kept.steps_taken)
+
+
+def test_blocked_loss_is_minus_log_one_minus_the_blocked_probability():
+    logits = torch.tensor([[2.0, 0.0, -1.0], [0.0, 0.0, 0.0]])
+    actions = torch.tensor([0, 2])
+    p = torch.softmax(logits, -1)[torch.arange(2), actions]
+    assert blocked_loss(logits, actions).item() == pytest.approx((-torch.log1p(-p)).mean().item(), rel=1e-6)
+
+
+def _always_west_policy(seed: int = 0) -> GoalPolicy:
+    """A tiny policy pretrained to say W whatever the state and goal."""
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10))
+    torch.manual_seed(seed)
+    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=seed)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    rng = np.random.default_rng(seed)
+    for _ in range(150):
+        s = torch.as_tensor(rng.uniform(-0.6, 0.6, (256, 2)), dtype=torch.float32)
+        g = torch.as_tensor(rng.uniform(-0.6, 0.6, (256, 2)), dtype=torch.float32)
+        loss = torch.nn.functional.cross_entropy(policy.logits(s, g), torch.full((256,), WEST))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    return policy, opt
+
+
+def _greedy_stays_stuck(policy, goal) -> bool:
+    env = make_env("four_rooms")
+    env.reset(seed=0, options={"state": np.array([0.05, -0.5]), "goal": goal})
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        s = env.state.copy()
+        env.step(int(policy.act(s, goal, rng, temperature=0.0)[0]))
+    return bool(np.allclose(env.state, s))  # the last greedy step went nowhere
+
+
+@pytest.mark.parametrize("blocked_weight", [1.0, 0.0])
+def test_a_policy_that_only_knows_blocked_moves_is_detected_and_trained_away(blocked_weight):
+    """The tiny maze: Four Rooms' bottom-right room, a policy pretrained to say W for
+    every state and goal. It walks W into the wall x = 0 and pushes there (10% random
+    steps, no random escapes after a stop): the data holds the walk and the pushes. The
+    greedy policy is stuck at the wall for goals it has seen (east of it): the detector
+    says so, and the blocked-move term trains it away; without the term (the blocked
+    steps dropped, as before issue 15) it stays stuck."""
+    env = make_env("four_rooms")
+    env.reset(seed=0, options={"state": WALL_START})
+    cfg = ExplorationConfig(random_steps=0, epsilon=0.1, stop_window=10, keep_blocked=True)
+    out, _, _ = explore(env, 600, "gcsl", _PushWest(), None, None, 5.0, None, cfg, np.random.default_rng(0),
+                        ExplorerCarry())
+    moved, blocked = split_blocked(out["state"], out["next_state"])
+    goals = out["next_state"][moved]
+    west = blocked[out["action"][blocked] == WEST]  # the pushes into the wall (the rest: random no-ops)
+    policy, opt = _always_west_policy()
+    rng = np.random.default_rng(1)
+    g = goals[rng.integers(0, len(goals), len(west))]
+    seen = [np.array([0.3, -0.5]), np.array([0.2, -0.55]), np.array([0.1, -0.6])]  # states of the data
+    # detected: at every blocked state the greedy policy's choice is the move that went nowhere
+    assert len(west) > 100 and blocked_mode_rate(policy, out["state"][west], out["action"][west], g) == 1.0
+    assert all(_greedy_stays_stuck(policy, goal) for goal in seen)
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=300,
+                       batch_size=128, relabel_window=20, relabel_discount=1.0, blocked_weight=blocked_weight)
+    metrics = train_policy(policy, opt, out["state"][moved], out["action"][moved], goals,
+                           np.zeros(len(moved), dtype=np.int64), cfg, np.random.default_rng(2),
+                           blocked_states=out["state"][blocked], blocked_actions=out["action"][blocked])
+    rate = blocked_mode_rate(policy, out["state"][west], out["action"][west], g)
+    assert metrics["policy_blocked_is_mode"] == pytest.approx(
+        blocked_mode_rate(policy, out["state"][blocked], out["action"][blocked],
+                          goals[rng.integers(0, len(goals), len(blocked))]), abs=0.15)  # the run's metric says it
+    if blocked_weight > 0:  # trained away: for no goal is the blocked move the mode any more
+        assert rate < 0.05 and metrics["policy_blocked_prob"] < 0.05
+        assert not any(_greedy_stays_stuck(policy, goal) for goal in seen)
+    else:  # relabelling alone leaves the policy pushing into the wall
+        assert rate > 0.2
+        assert all(_greedy_stays_stuck(policy, goal) for goal in seen)
+
+
+def test_blocked_weight_is_validated():
+    with pytest.raises(ValueError, match="blocked_weight must be >= 0"):
+        PolicyConfig(blocked_weight=-1.0)
+    with pytest.raises(ValueError, match="blocked_batch_size"):
+        PolicyConfig(blocked_batch_size=0)
