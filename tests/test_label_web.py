@@ -362,3 +362,26 @@ def test_queue_picks_up_new_requests_and_a_failed_write_keeps_the_lease(run, mon
     monkeypatch.undo()
     assert queue.answer(lease["lease_id"], "left", "a") == "ok"  # the same lease, retried
     assert queue.waiting() == 8 and len(run.read_labels()) == 1 and len(calls) == 1
+
+
+def test_a_failed_write_over_http_is_503_and_the_same_lease_answers_again(run, monkeypatch):
+    with serve(run, TOKEN) as app:
+        lease = json.loads(_get(f"{app.url}/api/next?token={TOKEN}&annotator=eve")[1])["lease_id"]
+
+        def failing(name, labels):
+            raise OSError("disk full")
+
+        monkeypatch.setattr(run, "write_labels", failing)
+        status, body = _post(f"{app.url}/api/answer?token={TOKEN}", {"lease_id": lease, "answer": "left"})
+        assert status == 503 and "send it again with the same lease_id" in body["error"]
+        assert run.read_labels().empty
+        monkeypatch.undo()
+        status, body = _post(f"{app.url}/api/answer?token={TOKEN}&annotator=eve", {"lease_id": lease, "answer": "left"})
+        assert status == 200 and body["ok"] and body["waiting"] == 5
+        status, body = _post(f"{app.url}/api/answer?token={TOKEN}", {"lease_id": lease, "answer": "left"})
+        assert status == 409 and "lease unknown" in body["error"]  # answered once
+        assert _get(f"{app.url}/api/nope?token={TOKEN}") == (404, b"not found\n")
+        assert _get(f"{app.url}/images/{'0' * 40}.png?token={TOKEN}") == (404, b"no such image\n")
+        assert _get(f"{app.url}/images/..%2F..%2Fstate.json?token={TOKEN}") == (404, b"not found\n")
+    labels = run.read_labels()
+    assert len(labels) == 1 and labels["annotator"].iloc[0] == "eve"
