@@ -50,6 +50,7 @@ from infra.tracking import (
     ensure_experiment,
     log_bytes,
     log_metrics,
+    log_success_curve,
     logged_at_step,
     start_run,
     ui_command,
@@ -328,6 +329,9 @@ def finish_round(ctx: RunContext, r: int, started: float, collected: list | None
     tracked = time.perf_counter()
     if not logged:
         log_metrics(client, ctx.mlflow_run_id, record["metrics"], step=record["step"], timestamp_ms=record["timestamp_ms"])
+    if "eval_success_rate" in record["metrics"]:  # drawn again whole, so a resume may draw it twice
+        log_success_curve(client, ctx.mlflow_run_id, f"{ctx.config.env} / {ctx.config.method} / seed {ctx.config.seed}",
+                          episodes=ctx.config.eval_episodes)
     crash_point("round.after_metrics")
     state["completed_rounds"] = r
     state["last_tracking_s"] = time.perf_counter() - tracked

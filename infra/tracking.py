@@ -219,3 +219,24 @@ def download_bytes(tracking_uri: str, run_id: str, artifact: str) -> bytes:
 
 def ui_command(tracking_uri: str) -> str:
     return f"mlflow ui --backend-store-uri {tracking_uri}"
+
+
+SUCCESS_CURVE_ARTIFACT = ("figures", "success_curve.png")
+
+
+def log_success_curve(client: MlflowClient, run_id: str, title: str, episodes: int | None = None) -> None:
+    """(Re)draws the run's success curve from its logged evaluations and logs it as
+    ``figures/success_curve.png`` (one file, replaced at each evaluation)."""
+    from infra.run_figures import success_curve_png
+
+    def history(key: str) -> list[tuple[int, float]]:
+        return [(m.step, m.value) for m in client.get_metric_history(run_id, key)]
+
+    sampled = history("eval_success_rate")
+    if not sampled:
+        return
+    deployable = client.get_run(run_id).data.tags.get("gear.deployable_env_steps")
+    png = success_curve_png(title, sampled, history("eval_success_low"), history("eval_success_high"),
+                            history("eval_greedy_success_rate"),
+                            deployable_step=int(deployable) if deployable else None, episodes=episodes)
+    log_bytes(client, run_id, png, *SUCCESS_CURVE_ARTIFACT)

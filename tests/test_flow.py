@@ -86,6 +86,36 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
     assert summary["labels_used"] == 120 and summary["env_steps"] == 1200
 
 
+def test_the_success_curve_figure_is_logged_and_drawn_from_the_evaluations(tiny_run, tmp_path):
+    from matplotlib.image import imread
+
+    from infra.run_figures import success_curve_png
+
+    _, state = tiny_run
+    summary = state.result()
+    png = download_bytes(summary["tracking_uri"], summary["mlflow_run_id"], "figures/success_curve.png")
+    (tmp_path / "curve.png").write_bytes(png)
+    image = imread(tmp_path / "curve.png")
+    assert image.shape == (440, 704, 4)  # 6.4 x 4.0 inches at 110 dpi
+    # the figure is a function of the logged evaluations: drawn again from them, the same pixels
+    client = client_for(summary["tracking_uri"])
+    run = client.get_run(summary["mlflow_run_id"])
+
+    def history(key):
+        return [(m.step, m.value) for m in client.get_metric_history(run.info.run_id, key)]
+
+    again = success_curve_png("four_rooms / gear / seed 3", history("eval_success_rate"), history("eval_success_low"),
+                              history("eval_success_high"), history("eval_greedy_success_rate"),
+                              deployable_step=int(run.data.tags["gear.deployable_env_steps"]), episodes=3)
+    (tmp_path / "again.png").write_bytes(again)
+    assert np.array_equal(imread(tmp_path / "again.png"), image)
+    blank = success_curve_png("four_rooms / gear / seed 3", [(400, 0.5), (1200, 1.0)])
+    (tmp_path / "blank.png").write_bytes(blank)
+    assert not np.array_equal(imread(tmp_path / "blank.png"), image)
+    with pytest.raises(ValueError, match="needs at least one evaluation"):
+        success_curve_png("x", [])
+
+
 def test_the_deployable_policy_is_registered_and_loads_with_pyfunc(tiny_run):
     import mlflow
 
