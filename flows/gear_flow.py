@@ -42,6 +42,7 @@ from flows.progress import report_progress
 from gear_core.config import RunConfig
 from infra.blob_store import open_store
 from infra.crash_points import crash_point
+from infra.provenance import packages_text, provenance_tags
 from infra.shards import RunStore
 from infra.tracking import (
     client_for,
@@ -172,13 +173,16 @@ def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id:
         client = client_for(tracking_uri)
         mlflow_run_id = state["mlflow_run_id"]
         client.update_run(mlflow_run_id, status="RUNNING")
+        _tag_resumed_code(client, mlflow_run_id)
     else:
         tracking_uri = tracking_uri or default_tracking_uri(data_dir)
         client = client_for(tracking_uri)
         experiment_id = ensure_experiment(client, f"gear-{config.env}", default_artifact_root(tracking_uri))
-        params = config.to_params() | {"run_id": run_id, "data_dir": str(store.url)}
+        params = config.to_params() | effective_params(config) | {"run_id": run_id, "data_dir": str(store.url)}
         mlflow_run_id = start_run(client, experiment_id, run_id, params,
-                                  tags={"gear.run_id": run_id, "gear.env": config.env, "gear.method": config.method})
+                                  tags={"gear.run_id": run_id, "gear.env": config.env, "gear.method": config.method}
+                                  | provenance_tags())
+        log_bytes(client, mlflow_run_id, packages_text().encode(), "environment", "packages.txt")
         crash_point("run.after_create")
     created_at = (state or {}).get("created_at")
     if not created_at:  # a new run: now; an older run.json without it: when its MLflow run started
@@ -196,6 +200,35 @@ def open_run(config: RunConfig, data_dir: str, tracking_uri: str | None, run_id:
     ctx = RunContext(config=config, data_dir=_ctx_data_dir(store, data_dir), run_id=run_id, tracking_uri=tracking_uri,
                      mlflow_run_id=mlflow_run_id, s3_endpoint_url=s3_endpoint_url)
     return ctx, new_state["completed_rounds"] + 1
+
+
+def effective_params(config: RunConfig) -> dict[str, str]:
+    """The values the run uses where its config says "the env's" (``density.bins=()``,
+    ``exploration.episode_length=0``), and the env's facts the learner reads, as MLflow
+    params (``effective.*``, ``env.*``)."""
+    from envs import env_spec
+
+    spec = env_spec(config.env)
+    return {
+        "effective.density.bins": str(tuple(config.density.bins or spec.density_bins)),
+        "effective.exploration.episode_length": str(config.exploration.episode_length or spec.episode_length),
+        "env.state_dim": str(spec.state_dim), "env.n_actions": str(spec.n_actions),
+        "env.eval_horizon": str(spec.eval_horizon), "env.success_threshold": str(spec.success_threshold),
+        "env.stop_threshold": str(spec.stop_threshold), "env.forward_goal": str(spec.forward_goal),
+        "env.backward_goal": str(spec.backward_goal), "env.state_low": str(spec.state_low),
+        "env.state_high": str(spec.state_high),
+    }
+
+
+def _tag_resumed_code(client, mlflow_run_id: str) -> None:
+    """A resume by other code than the run's start is tagged (``gear.resumed_git_commit``,
+    ``gear.resumed_package.*``); what the run started with stays as it was."""
+    tags = client.get_run(mlflow_run_id).data.tags
+    now = provenance_tags()
+    for key, value in now.items():
+        if key in tags and tags[key] != value:
+            name = "gear.resumed_git_commit" if key == "mlflow.source.git.commit" else key.replace("gear.", "gear.resumed_", 1)
+            client.set_tag(mlflow_run_id, name, value)
 
 
 def load_run_context(data_dir: str, run_id: str, s3_endpoint_url: str | None = None) -> RunContext:

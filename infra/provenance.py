@@ -56,3 +56,42 @@ def _git_state(root: Path) -> tuple[str | None, bool | None]:
         return None, None
     status = _git(root, "status", "--porcelain", "--untracked-files=no")
     return lines[1], None if status is None else bool(status.strip())
+
+
+KEY_PACKAGES = ("torch", "numpy", "prefect", "mlflow", "mujoco", "gymnasium", "pandas", "pyarrow",
+                "opencv-python-headless", "boto3", "prefect-dask", "distributed")
+
+
+def package_versions(names: tuple[str, ...] | None = None) -> dict[str, str]:
+    """``{distribution: version}`` of every installed distribution (or of ``names``;
+    a missing one is left out), sorted by name."""
+    if names is None:
+        found = {(d.metadata["Name"] or "").lower(): d.version for d in metadata.distributions()}
+        return dict(sorted((k, v) for k, v in found.items() if k))
+    out = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def provenance_tags() -> dict[str, str]:
+    """MLflow tags naming the code that runs: the commit under MLflow's own key (shown
+    in the run's page), whether the checkout had changes, the package version, Python
+    and the key packages' versions (``gear.package.<name>``)."""
+    import platform
+
+    code = code_version()
+    tags = {"gear.package_version": str(code["package_version"]), "gear.python": platform.python_version()}
+    if code["git_commit"]:
+        tags["mlflow.source.git.commit"] = code["git_commit"]
+        tags["gear.git_dirty"] = str(bool(code["git_dirty"])).lower()
+    tags |= {f"gear.package.{k}": v for k, v in package_versions(KEY_PACKAGES).items()}
+    return tags
+
+
+def packages_text() -> str:
+    """Every installed distribution as ``name==version`` lines (``pip freeze``'s form)."""
+    return "".join(f"{k}=={v}\n" for k, v in package_versions().items())

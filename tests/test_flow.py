@@ -76,6 +76,18 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
                 "fraction_subgoals_reached", "eval_mean_oracle_distance"):
         assert key in run.data.metrics, key
     assert run.data.metrics["labels_total"] == 120
+    # the effective values of "the env's" defaults, the env's facts, the code and its packages
+    from envs import env_spec
+    from infra.provenance import code_version
+
+    spec = env_spec("four_rooms")
+    assert run.data.params["density.bins"] == "()" and run.data.params["effective.density.bins"] == str(spec.density_bins)
+    assert run.data.params["effective.exploration.episode_length"] == str(spec.episode_length) != "0"
+    assert run.data.params["env.success_threshold"] == str(spec.success_threshold)
+    assert run.data.tags.get("mlflow.source.git.commit") == code_version()["git_commit"]
+    assert run.data.tags["gear.package.torch"] == __import__("torch").__version__
+    packages = download_bytes(summary["tracking_uri"], run.info.run_id, "environment/packages.txt").decode()
+    assert f"mlflow=={__import__('mlflow').__version__}\n" in packages and "prefect==" in packages
     arts = {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")}
     assert "checkpoints/policy-000002.pt" in arts and "checkpoints/density-000002.pt" in arts
     policy, _ = policy_from_bytes(download_bytes(summary["tracking_uri"], run.info.run_id, "checkpoints/policy-000002.pt"))
