@@ -233,7 +233,7 @@ def test_the_readme_snippet_runs_as_written(tmp_path, monkeypatch):
 
 
 def test_an_s3_data_dir_scans_the_same_way(s3_endpoint, monkeypatch):
-    from tests.s3_server import s3_store
+    from gear_testing.s3_server import s3_store
 
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
@@ -368,6 +368,7 @@ def test_the_runs_shards_and_labels_say_what_they_hold(tiny_run):
         meta = file_metadata(run.store.get_bytes(run.shard_key(key)))
         assert (meta["round"], meta["collector"], meta["env"]) == (key.round, key.collector, "four_rooms")
         assert meta["columns"]["obs_1"] == "state before the action: y (unitless)"
+        assert set(meta["columns"]) == set(run.read_shard(key).columns)  # every column the collector wrote
     label_meta = [file_metadata(run.store.get_bytes(k)) for k in run.label_keys()]
     assert len(label_meta) == 3 and all(m["kind"] == "labels" and m["env"] == "four_rooms" for m in label_meta)
     assert file_metadata(run.store.get_bytes(f"{run.base}/requests/round-000001.parquet"))["request_id"] == "round-000001"
