@@ -21,22 +21,18 @@ from __future__ import annotations
 import argparse
 import http.client
 import json
-import sys
 import tempfile
 import threading
 import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import pandas as pd
 
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from infra.blob_store import LocalBlobStore  # noqa: E402
-from infra.label_web import serve  # noqa: E402
-from infra.shards import RunStore, df_to_parquet_bytes, parquet_bytes_to_df  # noqa: E402
+from infra.blob_store import LocalBlobStore
+from infra.label_web import serve
+from infra.shards import RunStore, df_to_parquet_bytes, parquet_bytes_to_df
 
 TOKEN = "bench-token-0123456789"
 

@@ -26,14 +26,12 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def crowd_thread(backend, workers, rng, stop: threading.Event, period_s: float = 0.5) -> threading.Thread:
     """Workers pick up open HITs every ``period_s`` until ``stop`` is set."""
-    from infra.simulated_workers import work_all
+    from gear_testing.simulated_workers import work_all
 
     def loop() -> None:
         while not stop.is_set():
@@ -99,11 +97,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from envs import make_env
     from infra.blob_store import open_store
+    from gear_testing.mturk_server import LocalMTurkServer
+    from gear_testing.s3_server import moto_s3_server, s3_store
+    from gear_testing.simulated_workers import StoreEyes, make_workforce
     from infra.mturk_client import mturk_source_from_environment
-    from infra.mturk_server import LocalMTurkServer
     from infra.shards import RunStore
-    from infra.simulated_workers import StoreEyes, make_workforce
-    from tests.s3_server import moto_s3_server, s3_store
 
     n_spam = int(round(args.workers * args.spammers))
     mix = {"careful": args.workers - n_spam, "spammer_random": n_spam - n_spam // 2, "spammer_left": n_spam // 2}

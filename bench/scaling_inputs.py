@@ -25,8 +25,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 
 def median_time(fn, repeats: int) -> float:
     times = []
@@ -100,9 +98,9 @@ def learner_cost(repeats: int) -> dict:
 
 def main() -> int:
     from flows.cli import set_quiet_defaults
+    from gear_testing.s3_server import moto_s3_server, s3_store
     from infra.blob_store import LocalBlobStore
     from infra.tracking_server import local_tracking_server
-    from tests.s3_server import moto_s3_server, s3_store
 
     set_quiet_defaults()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

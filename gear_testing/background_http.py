@@ -1,71 +1,10 @@
-"""A threaded HTTP server in a daemon thread, with start / stop / context manager:
-the lifecycle the labelling page and the local MTurk server share.
-
-``PooledHTTPServer`` serves each connection on a pool of worker threads that grows with
-the load (and shrinks when idle) instead of starting a thread per connection: starting
-a thread makes the accepting thread wait for the new one to run, which under a burst
-of connections (and a busy GIL) serialises the accept loop into seconds of queueing.
-"""
+"""A threaded HTTP server in a daemon thread, with start / stop / context manager: the
+lifecycle of the local MTurk server (gear_testing.mturk_server)."""
 
 from __future__ import annotations
 
-import queue
 import threading
 from http.server import BaseHTTPRequestHandler, HTTPServer, ThreadingHTTPServer
-
-
-class PooledHTTPServer(HTTPServer):
-    """An HTTPServer whose connections are handled by worker threads taken from a pool:
-    a worker is added when more connections wait than workers are idle (up to
-    ``max_workers``; beyond that connections wait in the queue), and leaves after
-    ``idle_exit_s`` without work. Workers are daemon threads."""
-
-    max_workers = 1024
-    idle_exit_s = 30.0
-
-    def __init__(self, *args, **kwargs) -> None:
-        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
-        self._pool_lock = threading.Lock()
-        self._idle = 0
-        self._workers = 0
-        super().__init__(*args, **kwargs)
-
-    def process_request(self, request, client_address) -> None:
-        self._jobs.put((request, client_address))
-        with self._pool_lock:
-            grow = self._jobs.qsize() > self._idle and self._workers < self.max_workers
-            if grow:
-                self._workers += 1
-        if grow:
-            threading.Thread(target=self._work, name="http-worker", daemon=True).start()
-
-    def _work(self) -> None:
-        while True:
-            with self._pool_lock:
-                self._idle += 1
-            try:
-                job = self._jobs.get(timeout=self.idle_exit_s)
-            except queue.Empty:
-                job = None
-            with self._pool_lock:
-                self._idle -= 1
-                if job is None:  # idle too long, or server_close
-                    self._workers -= 1
-                    return
-            request, client_address = job
-            try:
-                self.finish_request(request, client_address)
-            except Exception:
-                self.handle_error(request, client_address)
-            finally:
-                self.shutdown_request(request)
-
-    def server_close(self) -> None:
-        super().server_close()
-        with self._pool_lock:
-            workers = self._workers
-        for _ in range(workers):
-            self._jobs.put(None)
 
 
 class BackgroundHTTPServer:
@@ -78,7 +17,7 @@ class BackgroundHTTPServer:
     # the listen backlog: socketserver's default of 5 drops or resets a burst of clients
     # connecting at once (the kernel caps it at net.core.somaxconn)
     request_queue_size = 1024
-    server_class: type[HTTPServer] = ThreadingHTTPServer  # or PooledHTTPServer
+    server_class: type[HTTPServer] = ThreadingHTTPServer
 
     def __init__(self, host: str, port: int) -> None:
         self.host, self.port = host, port

@@ -20,7 +20,7 @@ need assignments MTurk itself would not produce (duplicates, late answers).
 The server listens on 127.0.0.1 on an ephemeral port, in a daemon thread::
 
     with LocalMTurkServer() as server:
-        client = boto3.client("mturk", endpoint_url=server.url, region_name="us-east-1", ...)
+        client = mturk_client(server.url)  # boto3.client("mturk", endpoint_url=server.url, ...)
 
 Request headers (which carry the SigV4 ``Authorization``) are never logged.
 """
@@ -39,7 +39,8 @@ from decimal import Decimal, InvalidOperation
 from http.server import BaseHTTPRequestHandler
 from typing import Any, Callable
 
-from infra.background_http import BackgroundHTTPServer
+from gear_testing.background_http import BackgroundHTTPServer
+from gear_testing import FAKE_KEY_ID, FAKE_SECRET
 
 log = logging.getLogger(__name__)
 
@@ -518,3 +519,12 @@ class LocalMTurkServer(BackgroundHTTPServer):
     def configure(self, httpd) -> None:
         httpd.backend = self.backend  # type: ignore[attr-defined]
         httpd.model = _service_model()  # type: ignore[attr-defined]
+
+
+def mturk_client(endpoint: str, key_id: str = FAKE_KEY_ID, secret: str = FAKE_SECRET):
+    """The unchanged boto3 ``mturk`` client, pointed at a local endpoint (fake credentials:
+    the local server checks that a request is signed, not by whom)."""
+    import boto3
+
+    return boto3.client("mturk", endpoint_url=endpoint, region_name="us-east-1",
+                        aws_access_key_id=key_id, aws_secret_access_key=secret)

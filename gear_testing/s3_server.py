@@ -1,14 +1,14 @@
-"""Test helpers: moto's S3 server and the local MTurk server, both on 127.0.0.1,
-started by the tests themselves and stopped after (use as context managers)."""
+"""moto's S3 server on 127.0.0.1 (started and stopped by whoever uses it: a context
+manager) and fresh buckets on it as S3BlobStores."""
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import socket
 import uuid
 
-FAKE_KEY_ID = "testing"
-FAKE_SECRET = "testing"
+from gear_testing import FAKE_KEY_ID, FAKE_SECRET
 
 
 def free_port() -> int:
@@ -19,9 +19,11 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def moto_s3_server():
-    """Yields the endpoint URL of a moto S3 server running in a thread."""
+    """Yields the endpoint URL of a moto S3 server running in a thread (werkzeug's log of
+    every request is silenced: warnings and errors still show)."""
     from moto.server import ThreadedMotoServer
 
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)
     port = free_port()
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
     server.start()
@@ -42,11 +44,3 @@ def s3_store(endpoint: str, key_id: str = FAKE_KEY_ID, secret: str = FAKE_SECRET
                           aws_access_key_id=key_id, aws_secret_access_key=secret)
     client.create_bucket(Bucket=bucket)
     return S3BlobStore(bucket, "gear", client=client)
-
-
-def mturk_client(endpoint: str, key_id: str = FAKE_KEY_ID, secret: str = FAKE_SECRET):
-    """The unchanged boto3 mturk client, pointed at a local endpoint."""
-    import boto3
-
-    return boto3.client("mturk", endpoint_url=endpoint, region_name="us-east-1",
-                        aws_access_key_id=key_id, aws_secret_access_key=secret)

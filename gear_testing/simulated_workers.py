@@ -1,4 +1,4 @@
-"""Simulated MTurk workers for the local server (infra.mturk_server).
+"""Simulated MTurk workers for the local server (gear_testing.mturk_server).
 
 A worker reads a HIT the way a browser would: it parses the HIT's HTML question for the
 question ids and image URLs, "looks" at each image, and submits QuestionFormAnswers XML
@@ -27,7 +27,7 @@ import numpy as np
 
 from infra.label_images import read_sidecar
 from infra.mturk_protocol import QuestionView, answers_xml, parse_question_html
-from infra.mturk_server import MTurkBackend, MTurkError
+from gear_testing.mturk_server import MTurkBackend, MTurkError
 
 KINDS = ("careful", "noisy", "spammer_random", "spammer_left", "quitter")
 

@@ -5,7 +5,7 @@ An image is addressed by its content: the key is
 state twice writes the same object (idempotent) and a key reveals nothing about the
 answer. Beside each PNG a small JSON sidecar (same name, ``.json``) keeps the state and
 goal it shows; labelling pages never read it, simulated workers use it as their "eyes"
-(see infra.simulated_workers).
+(see gear_testing.simulated_workers).
 
 The same keys serve the MTurk path (an S3 store: workers get presigned URLs, never
 inlined bytes) and the local labelling page (served by infra.label_web).

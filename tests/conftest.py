@@ -23,7 +23,7 @@ def prefect_harness():
 @pytest.fixture(scope="session")
 def s3_endpoint():
     """moto's S3 server on 127.0.0.1 for the whole session; tests make their own buckets."""
-    from tests.s3_server import moto_s3_server
+    from gear_testing.s3_server import moto_s3_server
 
     with moto_s3_server() as url:
         yield url

@@ -12,13 +12,13 @@ import pandas as pd
 import pytest
 
 from envs import make_env
+from gear_testing.mturk_server import LocalMTurkServer, MTurkBackend, mturk_client
+from gear_testing.s3_server import s3_store
+from gear_testing.simulated_workers import StoreEyes, make_workforce, work_all
 from infra.mturk_client import (MASTERS_QUALIFICATION, SANDBOX_ENDPOINT, BudgetExceeded, MTurkConfig,
                                 MTurkLabelSource, MTurkRequester, make_mturk_source)
 from infra.mturk_protocol import QUESTION_XML_LIMIT, parse_question_html
-from infra.mturk_server import LocalMTurkServer, MTurkBackend
 from infra.shards import RunStore, labels_to_arrays, parquet_bytes_to_df
-from infra.simulated_workers import StoreEyes, make_workforce, work_all
-from tests.s3_server import mturk_client, s3_store
 
 logging.getLogger("werkzeug").setLevel(logging.ERROR)
 ENV = make_env("four_rooms")

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from envs import make_env
+from gear_testing.mturk_server import LocalMTurkServer, mturk_client
+from gear_testing.s3_server import s3_store
 from infra.mturk_client import MTurkConfig, MTurkRequester
 from infra.mturk_protocol import (MAX_FREE_TEXT_CHARS, QuestionView, answers_xml, build_question_html,
                                   parse_answers, wrap_html_question)
-from infra.mturk_server import LocalMTurkServer
 from infra.shards import RunStore
-from tests.s3_server import mturk_client, s3_store
 from tests.test_mturk import make_pairs
 
 logging.getLogger("werkzeug").setLevel(logging.ERROR)

@@ -12,10 +12,10 @@ import pytest
 
 from envs import make_env
 from flows.gear_flow import gear_run_flow
-from infra.mturk_server import LocalMTurkServer
-from infra.simulated_workers import StoreEyes, make_workforce, work_all
+from gear_testing.mturk_server import LocalMTurkServer
+from gear_testing.s3_server import s3_store
+from gear_testing.simulated_workers import StoreEyes, make_workforce, work_all
 from infra.tracking import client_for, download_bytes
-from tests.s3_server import s3_store
 from tests.test_flow import _overrides
 
 SECRET = "SECRETpipeline/key+4242ZZ"

@@ -4,9 +4,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from gear_testing.s3_server import s3_store
 from infra.blob_store import LocalBlobStore, open_store
 from infra.shards import RunStore, ShardKey, labels_to_arrays
-from tests.s3_server import s3_store
 
 
 @pytest.fixture(params=["local", "s3"])
