@@ -8,11 +8,13 @@
   XML document whose size is checked against MTurk's 65,535-byte limit.
 * ``parse_question_html``: the inverse, used by simulated workers to find question ids
   and image URLs in a HIT.
-* ``parse_answers``: QuestionFormAnswers XML from an assignment into answers. It never
-  raises: malformed, truncated, oversized or hostile input gives a result whose
-  ``reason`` says what was wrong, and every oddity met on the way (unknown question
-  ids, repeated ids, values outside left / right / unknown, oversized fields) is listed
-  in ``problems``.
+* ``parse_answers``: QuestionFormAnswers XML from an assignment into answers, parsed by
+  defusedxml (a document type declaration, entity declarations and external references
+  are refused; markup-like text inside an element, escaped as MTurk escapes it, is just
+  text). It never raises: malformed, truncated, oversized or hostile input gives a
+  result whose ``reason`` says what was wrong, and every oddity met on the way (unknown
+  question ids, repeated ids, values outside left / right / unknown, oversized fields)
+  is listed in ``problems``.
 * ``review_assignment``: the paper's filter. Accept a response only if it is complete
   and its control questions have at most 1 wrong and at most 1 "don't know".
 """
@@ -21,9 +23,12 @@ from __future__ import annotations
 
 import html
 import re
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from html.parser import HTMLParser
+from xml.etree.ElementTree import Element, ParseError
+
+import defusedxml
+import defusedxml.ElementTree
 
 ANSWER_VALUES = ("left", "right", "unknown")
 QUESTION_XML_LIMIT = 65535
@@ -151,9 +156,16 @@ class _QuestionPageParser(HTMLParser):
             self.form_fields.append(a["name"])
 
 
+def parse_xml(text: str) -> Element:
+    """An XML document's root, by defusedxml: no DTD (``<!DOCTYPE``), no entity
+    declarations, no external references (DefusedXmlException, a ValueError, names
+    which); malformed XML raises ParseError."""
+    return defusedxml.ElementTree.fromstring(text, forbid_dtd=True)
+
+
 def parse_question_html(question_xml: str) -> list[QuestionView]:
     """Questions of an HTMLQuestion document (what a worker's browser would show)."""
-    root = ET.fromstring(question_xml)
+    root = parse_xml(question_xml)
     content = next((el.text or "" for el in root.iter() if _local(el.tag) == "HTMLContent"), "")
     parser = _QuestionPageParser()
     parser.feed(content)
@@ -216,12 +228,15 @@ def _parse_answers(xml_text: object, expected: frozenset[str]) -> ParsedAnswers:
     size = len(xml_text.encode("utf-8", errors="replace"))
     if size > MAX_ANSWER_XML_BYTES:
         return ParsedAnswers(reason=f"answer XML is {size} bytes, more than the {MAX_ANSWER_XML_BYTES} accepted")
-    upper = xml_text.upper()
-    if "<!DOCTYPE" in upper or "<!ENTITY" in upper:
-        return ParsedAnswers(reason="answer XML declares a DTD or entities, which are not accepted")
     try:
-        root = ET.fromstring(xml_text)
-    except ET.ParseError as exc:
+        root = parse_xml(xml_text)
+    except defusedxml.DTDForbidden:
+        return ParsedAnswers(reason="answer XML declares a DTD (<!DOCTYPE ...>), which is not accepted: "
+                                    "send a QuestionFormAnswers document without one")
+    except defusedxml.DefusedXmlException as exc:  # entity declarations, external references
+        return ParsedAnswers(reason=f"answer XML declares entities or external references ({type(exc).__name__}), "
+                                    "which are not accepted: send a QuestionFormAnswers document without them")
+    except ParseError as exc:
         return ParsedAnswers(reason=f"answer XML is malformed or truncated ({clean_text(exc, 120)})")
     if _local(root.tag) != "QuestionFormAnswers":
         return ParsedAnswers(reason=f"answer XML root is {clean_text(_local(root.tag), 60)!r}, not QuestionFormAnswers")

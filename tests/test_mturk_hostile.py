@@ -240,6 +240,37 @@ def _raw_call(url: str, op: str, body: dict):
     raise AssertionError("the server accepted a request missing a required member")
 
 
+def test_markup_text_inside_an_answer_parses_and_a_real_dtd_is_refused():
+    """defusedxml refuses declarations, not text: a comment that mentions '<!DOCTYPE'
+    (escaped, as MTurk writes form fields; or in a CDATA section) is a valid answer."""
+    qids = {f"q{k:02d}" for k in range(12)}
+    fields = {q: "right" for q in sorted(qids)}
+    comment = '<!DOCTYPE html> <!ENTITY x "y"> &x; <!-- hi -->'
+    parsed = parse_answers(answers_xml({**fields, "comment": comment}), qids)
+    assert parsed.readable and parsed.answers == fields and parsed.free_text["comment"] == comment
+    assert "&lt;!DOCTYPE html&gt;" in answers_xml({"comment": comment})  # what goes over the wire
+    cdata = answers_xml(fields).replace("</QuestionFormAnswers>", "<Answer><QuestionIdentifier>comment"
+                                        "</QuestionIdentifier><FreeText><![CDATA[<!DOCTYPE a [<!ENTITY b 'c'>]>]]>"
+                                        "</FreeText></Answer></QuestionFormAnswers>")
+    parsed = parse_answers(cdata, qids)
+    assert parsed.answers == fields and parsed.free_text["comment"] == "<!DOCTYPE a [<!ENTITY b 'c'>]>"
+
+    body = answers_xml(fields).split("?>", 1)[1]
+    declared = {
+        "plain doctype": "<!DOCTYPE QuestionFormAnswers>" + body,
+        "internal entity": '<!DOCTYPE q [<!ENTITY e "left">]>' + body.replace(">right<", ">&e;<", 1),
+        "external entity": '<!DOCTYPE q [<!ENTITY e SYSTEM "file:///etc/passwd">]>' + body.replace(">right<", ">&e;<", 1),
+        "external dtd": '<!DOCTYPE q SYSTEM "http://127.0.0.1:9/q.dtd">' + body,
+    }
+    for name, text in declared.items():
+        parsed = parse_answers(text, qids)
+        assert not parsed.readable and parsed.answers == {}, name
+        assert parsed.reason == ("answer XML declares a DTD (<!DOCTYPE ...>), which is not accepted: "
+                                 "send a QuestionFormAnswers document without one"), name
+    undeclared = parse_answers(body.replace(">right<", ">&e;<", 1), qids)  # an entity never declared
+    assert "malformed" in undeclared.reason and "undefined entity" in undeclared.reason
+
+
 def test_parse_answers_never_raises_on_mutated_input():
     rng = np.random.default_rng(0)
     qids = {f"q{k:02d}" for k in range(12)}
