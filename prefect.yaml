@@ -1,5 +1,6 @@
 # Prefect deployments of the GEAR pipeline.
 #
+#   prefect server start --background; export PREFECT_API_URL=http://127.0.0.1:4200/api
 #   prefect work-pool create gear --type process     # once
 #   prefect deploy --all                             # from the project folder
 #   prefect worker start --pool gear                 # one or more workers
@@ -122,8 +123,9 @@ deployments:
       name: gear
     description: Harvest submitted assignments every 5 minutes; approve/reject; log labels, annotators, cost.
     tags: [gear, mturk]
-    schedules:
+    schedules:  # paused: it needs AWS credentials (README, "Long autonomous runs", to resume it)
       - interval: 300
+        active: false
     parameters:
       run_id: four-rooms-gear-mturk-seed0
       data_dir: s3://my-gear-bucket/gear-data
