@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_data_parser(sub)
 
+    from flows.export_cli import add_export_parser
+
+    add_export_parser(sub)
+
     sub.add_parser("envs", help="list the environments")
 
     label = sub.add_parser("label", help="labelling tools")
@@ -205,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
             from flows.sweep_cli import cmd_sweep
 
             return cmd_sweep(args)
+        if args.command == "export":
+            from flows.export_cli import cmd_export
+
+            return cmd_export(args)
         if args.command == "data":
             from flows.data_cli import cmd_data
 

@@ -181,6 +181,28 @@ def test_the_deployable_policy_is_registered_and_loads_with_pyfunc(tiny_run):
     assert sampled.between(0, 8).all() and sampled.nunique() > 1
 
 
+def test_gear_export_hands_out_the_deployable_policy(tiny_run, tmp_path, capsys):
+    data_dir, state = tiny_run
+    summary = state.result()
+    run = client_for(summary["tracking_uri"]).get_run(summary["mlflow_run_id"])
+    chosen = run.data.tags["gear.deployable_checkpoint"]
+    out = tmp_path / "deploy.pt"
+    assert cli_main(["export", "--run-id", "tiny", "--data-dir", data_dir, "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"policy of round {int(chosen[7:13])} (the deployable one" in said and "models:/gear-four_rooms-gear/" in said
+    exported, ck = policy_from_bytes(out.read_bytes())
+    assert ck["optimizer"] is None  # acting weights only
+    original, _ = policy_from_bytes(download_bytes(summary["tracking_uri"], summary["mlflow_run_id"], f"checkpoints/{chosen}"))
+    states = np.random.default_rng(0).uniform(-0.6, 0.6, (64, 2))
+    goals = np.tile([0.25, 0.25], (64, 1))
+    rng = np.random.default_rng(0)
+    assert (exported.act(states, goals, rng) == original.act(states, goals, rng)).all()
+    assert cli_main(["export", "--run-id", "tiny", "--data-dir", data_dir, "--out", str(out)]) == 2
+    assert "the file exists" in capsys.readouterr().err
+    assert cli_main(["export", "--run-id", "tiny", "--data-dir", data_dir, "--round", "7", "--out", str(tmp_path / "x")]) == 2
+    assert "--round 7: run 'tiny' has no policy checkpoint of that round; accepted: 0..2" in capsys.readouterr().err
+
+
 def test_each_of_the_six_tasks_ran_under_prefect(tiny_run):
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
