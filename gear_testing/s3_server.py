@@ -9,6 +9,7 @@ import socket
 import uuid
 
 from gear_testing import FAKE_KEY_ID, FAKE_SECRET
+from infra.blob_store import S3_MAX_ATTEMPTS, S3_MAX_PAGE, S3BlobStore, make_s3_client
 
 
 def free_port() -> int:
@@ -33,14 +34,12 @@ def moto_s3_server():
         server.stop()
 
 
-def s3_store(endpoint: str, key_id: str = FAKE_KEY_ID, secret: str = FAKE_SECRET, bucket: str | None = None):
-    """A fresh bucket on the moto server, as an S3BlobStore."""
-    import boto3
-
-    from infra.blob_store import S3BlobStore
-
+def s3_store(endpoint: str, key_id: str = FAKE_KEY_ID, secret: str = FAKE_SECRET, bucket: str | None = None,
+             max_attempts: int = S3_MAX_ATTEMPTS, list_page_size: int = S3_MAX_PAGE) -> S3BlobStore:
+    """A fresh bucket on the moto server, as an S3BlobStore whose client has the store's
+    own config (``infra.blob_store.make_s3_client``: timeouts, botocore's retries)."""
     bucket = bucket or f"gear-test-{uuid.uuid4().hex[:8]}"
-    client = boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1",
-                          aws_access_key_id=key_id, aws_secret_access_key=secret)
+    client = make_s3_client(endpoint, max_attempts, region_name="us-east-1", aws_access_key_id=key_id,
+                            aws_secret_access_key=secret)
     client.create_bucket(Bucket=bucket)
-    return S3BlobStore(bucket, "gear", client=client)
+    return S3BlobStore(bucket, "gear", client=client, list_page_size=list_page_size)

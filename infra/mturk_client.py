@@ -56,6 +56,7 @@ SANDBOX_ENDPOINT = "https://mturk-requester-sandbox.us-east-1.amazonaws.com"
 PRODUCTION_ENDPOINT = "https://mturk-requester.us-east-1.amazonaws.com"
 MASTERS_QUALIFICATION = {"production": "2F1QJWKUDD8XADTFD2Q0G6UTO95ALH", "sandbox": "2ARFPLSP75KLA8M8DH1HTEQVJT3SY6"}
 FEE_RATE = Decimal("0.20")
+PAGE_SIZE = 100  # MaxResults of a listing call: MTurk's largest page
 
 
 class BudgetExceeded(ValueError):
@@ -348,16 +349,17 @@ class MTurkRequester:
         log.info("created HIT %s (%d questions) for request %s", hit_id, len(hit["questions"]), hit["request_id"])
         return record
 
+    def _pages(self, operation: str, **params):
+        """Every page of a listing operation, by boto3's paginator (MaxResults = 100,
+        MTurk's largest page; NextToken carried from page to page)."""
+        return self.client.get_paginator(operation).paginate(**params, PaginationConfig={"PageSize": PAGE_SIZE})
+
     def _find_hit(self, hit_key: str) -> str | None:
-        token = None
-        while True:
-            resp = self.client.list_hits(MaxResults=100, **({"NextToken": token} if token else {}))
-            for h in resp.get("HITs", []):
+        for page in self._pages("list_hits"):
+            for h in page.get("HITs", []):
                 if h.get("RequesterAnnotation") == hit_key:
                     return h["HITId"]
-            token = resp.get("NextToken")
-            if not token:
-                return None
+        return None
 
     # ---- harvest ----
     def harvest(self, run: RunStore) -> HarvestReport:
@@ -404,17 +406,13 @@ class MTurkRequester:
         return report
 
     def _list_assignments(self, hit_id: str) -> list[dict]:
-        out, seen, token = [], set(), None
-        while True:
-            resp = self.client.list_assignments_for_hit(HITId=hit_id, MaxResults=100,
-                                                         **({"NextToken": token} if token else {}))
-            for a in resp.get("Assignments", []):
+        out, seen = [], set()
+        for page in self._pages("list_assignments_for_hit", HITId=hit_id):
+            for a in page.get("Assignments", []):
                 if a.get("AssignmentId") not in seen:  # a page boundary may repeat an item
                     seen.add(a.get("AssignmentId"))
                     out.append(a)
-            token = resp.get("NextToken")
-            if not token:
-                return out
+        return out
 
     def _review_hit(self, run: RunStore, record: dict, manifest: dict, known: dict, fresh: list, labels: list,
                     report: HarvestReport):
@@ -553,13 +551,7 @@ class MTurkRequester:
         offenders = stats[stats["rejected"] >= n]["worker_id"].tolist()
         if not offenders:
             return
-        blocked, token = set(), None
-        while True:
-            resp = self.client.list_worker_blocks(MaxResults=100, **({"NextToken": token} if token else {}))
-            blocked |= {b["WorkerId"] for b in resp.get("WorkerBlocks", [])}
-            token = resp.get("NextToken")
-            if not token:
-                break
+        blocked = {b["WorkerId"] for page in self._pages("list_worker_blocks") for b in page.get("WorkerBlocks", [])}
         for worker in offenders:
             if worker not in blocked:
                 self.client.create_worker_block(

@@ -17,7 +17,7 @@ from gear_testing.s3_server import s3_store
 from gear_testing.simulated_workers import StoreEyes, make_workforce, work_all
 from infra.mturk_client import (MASTERS_QUALIFICATION, SANDBOX_ENDPOINT, BudgetExceeded, MTurkConfig,
                                 MTurkLabelSource, MTurkRequester, make_mturk_source)
-from infra.mturk_protocol import QUESTION_XML_LIMIT, parse_question_html
+from infra.mturk_protocol import QUESTION_XML_LIMIT, parse_question_html, wrap_html_question
 from infra.shards import RunStore, labels_to_arrays, parquet_bytes_to_df
 
 logging.getLogger("werkzeug").setLevel(logging.ERROR)
@@ -206,23 +206,20 @@ def test_round_trip_with_spammers_and_quitters(s3_endpoint, mturk):
         assert stats.loc["WSPAMMERLEFT000", "control_accuracy"] == 0.5
 
 
-class FailingClient:
-    """A boto3 client whose ``fail_on``-th call of ``method`` raises (the harvest dies)."""
+def dying_client(endpoint: str, method: str, fail_on: int):
+    """A boto3 mturk client whose ``fail_on``-th call of ``method`` raises (the harvest
+    dies there): a botocore ``before-call`` hook, so calls made by paginators count too."""
+    client = mturk_client(endpoint)
+    operation = client.meta.method_to_api_mapping[method]
+    count = [0]
 
-    def __init__(self, client, method: str, fail_on: int) -> None:
-        self._client, self._method, self._fail_on, self.count = client, method, fail_on, 0
+    def die(**kwargs):
+        count[0] += 1
+        if count[0] == fail_on:
+            raise RuntimeError("injected: the harvest process died here")
 
-    def __getattr__(self, name):
-        attr = getattr(self._client, name)
-        if name != self._method:
-            return attr
-
-        def wrapped(**kwargs):
-            self.count += 1
-            if self.count == self._fail_on:
-                raise RuntimeError("injected: the harvest process died here")
-            return attr(**kwargs)
-        return wrapped
+    client.meta.events.register(f"before-call.mturk.{operation}", die)
+    return client
 
 
 @pytest.mark.parametrize("method,fail_on", [("approve_assignment", 3), ("reject_assignment", 1),
@@ -232,7 +229,7 @@ def test_harvest_killed_half_way_then_again_stores_every_answer_once(s3_endpoint
     run = RunStore(store, "mturk-run")
     config = MTurkConfig(assignments_per_hit=3, budget_usd=50.0)
     real = mturk_client(mturk.url)
-    dying = MTurkRequester(FailingClient(real, method, fail_on), ENV, config, store)
+    dying = MTurkRequester(dying_client(mturk.url, method, fail_on), ENV, config, store)
     launch_and_work(run, dying, store, mturk)
     with pytest.raises(RuntimeError, match="injected"):
         dying.harvest(run)
@@ -311,6 +308,37 @@ def test_listing_pages_through_more_than_100_assignments(s3_endpoint, mturk):
     pages = list(client.get_paginator("list_assignments_for_hit").paginate(
         HITId=mturk.backend.hit_order[0], PaginationConfig={"PageSize": 40}))
     assert [p["NumResults"] for p in pages] == [40, 40, 40, 10]
+
+
+def test_hit_and_worker_block_listings_page_through_with_the_paginator(s3_endpoint, mturk):
+    """More than 100 HITs and worker blocks: the HIT created before a crash is found on the
+    second ListHITs page, the offender already blocked on the second ListWorkerBlocks page."""
+    client = mturk_client(mturk.url)
+    question = wrap_html_question("<!DOCTYPE html><html><body>another requester's HIT</body></html>")
+    for k in range(120):
+        client.create_hit(MaxAssignments=1, LifetimeInSeconds=600, AssignmentDurationInSeconds=60, Reward="0.01",
+                          Title=f"other {k}", Description="not ours", Question=question)
+    for k in range(110):
+        client.create_worker_block(WorkerId=f"W{k:03d}", Reason="another requester's block")
+    config = MTurkConfig(assignments_per_hit=3, budget_usd=50.0, block_after_rejections=1)
+    store, run, requester = setup(s3_endpoint, mturk, config)
+    rng = np.random.default_rng(4)
+    [hit_id] = requester.launch_batch(run, "req-0", make_pairs(8, 4), rng)
+    assert mturk.backend.hit_order.index(hit_id) == 120  # on ListHITs' second page
+    [record] = [k for k in store.list(f"{run.base}/mturk/hits/")]
+    store.delete(record)  # as if the launch had died between CreateHIT and recording the HIT id
+    calls = len(mturk.backend.calls)
+    assert requester.launch_batch(run, "req-0", make_pairs(8, 4), rng) == [hit_id]
+    assert mturk.backend.calls[calls:].count("ListHITs") == 2 and len(mturk.backend.hits) == 121
+
+    work_all(mturk.backend, make_workforce(ENV, StoreEyes(store), {"careful": 2, "spammer_left": 1}, rng), rng)
+    client.create_worker_block(WorkerId="WSPAMMERLEFT000", Reason="blocked before")  # sorts after W000..W109
+    calls = len(mturk.backend.calls)
+    report = requester.harvest(run)
+    assert report.rejected_assignments == 1
+    assert mturk.backend.calls[calls:].count("ListWorkerBlocks") == 2  # 100 + 11
+    assert "CreateWorkerBlock" not in mturk.backend.calls[calls:]  # found blocked already, on page 2
+    assert mturk.backend.blocks["WSPAMMERLEFT000"] == "blocked before"
 
 
 def test_label_source_factory_and_proximity_training(s3_endpoint, mturk):

@@ -1,11 +1,17 @@
-"""Shard and label storage, the same on a local folder and on S3 (moto's server)."""
+"""Shard and label storage, the same on a local folder and on S3 (moto's server); S3
+calls retried by botocore against a local endpoint that fails on purpose."""
 
+import threading
+from http.server import BaseHTTPRequestHandler
+
+import botocore.exceptions
 import numpy as np
 import pandas as pd
 import pytest
 
-from gear_testing.s3_server import s3_store
-from infra.blob_store import LocalBlobStore, open_store
+from gear_testing.background_http import BackgroundHTTPServer
+from gear_testing.s3_server import free_port, s3_store
+from infra.blob_store import S3_MAX_ATTEMPTS, LocalBlobStore, S3BlobStore, make_s3_client, open_store
 from infra.shards import RunStore, ShardKey, labels_to_arrays
 
 
@@ -74,6 +80,109 @@ def test_bad_labels_and_names_are_refused_with_the_value(store):
     with pytest.raises(ValueError, match="run id '../escape' is not accepted"):
         RunStore(store, "../escape")
     assert run.label_keys() == []
+
+
+def test_an_s3_listing_pages_through_every_key(s3_endpoint):
+    store = s3_store(s3_endpoint, list_page_size=2)
+    keys = [f"runs/r/k{i}" for i in range(5)]
+    for key in keys + ["runs/other/x"]:
+        store.put_bytes(key, b"x")
+    calls = []
+    store.client.meta.events.register("before-call.s3.ListObjectsV2", lambda **kw: calls.append(kw["params"]))
+    assert store.list("runs/r/") == keys
+    assert len(calls) == 3 and all(c["query_string"]["max-keys"] == 2 for c in calls)  # 2 + 2 + 1 keys
+    assert "continuation-token" in calls[1]["query_string"]
+    with pytest.raises(ValueError, match="list_page_size must be an integer from 1 to 1000"):
+        S3BlobStore(store.bucket, client=store.client, list_page_size=5000)
+
+
+class _FlakyS3Handler(BaseHTTPRequestHandler):
+    """An S3 endpoint that answers each request with the next status of the server's
+    ``script`` (S3's error XML; "SlowDown" is a throttling 503), then 200 with a body."""
+
+    protocol_version = "HTTP/1.1"
+    codes = {500: "InternalError", 503: "ServiceUnavailable", "SlowDown": "SlowDown", 404: "NoSuchKey",
+             403: "AccessDenied"}
+
+    def log_message(self, format, *args) -> None:
+        pass
+
+    def do_GET(self) -> None:  # noqa: N802
+        server = self.server
+        with server.lock:
+            server.requests += 1
+            step = server.script.pop(0) if server.script else 200
+        status = 503 if step == "SlowDown" else step
+        body = b"stored bytes" if status == 200 else (
+            f"<?xml version=\"1.0\" encoding=\"UTF-8\"?><Error><Code>{self.codes[step]}</Code>"
+            f"<Message>failing on purpose</Message><RequestId>r{server.requests}</RequestId></Error>").encode()
+        self.send_response(status)
+        self.send_header("Content-Type", "application/octet-stream" if status == 200 else "application/xml")
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("x-amz-request-id", f"r{server.requests}")
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    do_HEAD = do_GET
+
+
+class _FlakyS3(BackgroundHTTPServer):
+    handler = _FlakyS3Handler
+    thread_name = "flaky-s3"
+
+    def __init__(self) -> None:
+        super().__init__("127.0.0.1", 0)
+
+    def configure(self, httpd) -> None:
+        httpd.lock, httpd.requests, httpd.script = threading.Lock(), 0, []
+
+    def expect(self, script: list) -> None:
+        self._httpd.requests, self._httpd.script = 0, list(script)
+
+    @property
+    def requests(self) -> int:
+        return self._httpd.requests
+
+
+@pytest.fixture()
+def flaky_s3(monkeypatch):
+    for var, value in (("AWS_ACCESS_KEY_ID", "testing"), ("AWS_SECRET_ACCESS_KEY", "testing"),
+                       ("AWS_DEFAULT_REGION", "us-east-1")):
+        monkeypatch.setenv(var, value)
+    with _FlakyS3() as server:
+        yield server
+
+
+def test_s3_errors_are_retried_by_botocore_and_others_raised_at_once(flaky_s3):
+    store = S3BlobStore("bucket", "gear", client=make_s3_client(flaky_s3.url, max_attempts=4))
+    flaky_s3.expect([500, 503, "SlowDown"])  # transient, transient, throttled: the fourth try works
+    assert store.get_bytes("runs/r/x.bin") == b"stored bytes" and flaky_s3.requests == 4
+    flaky_s3.expect([500] * 10)
+    with pytest.raises(botocore.exceptions.ClientError, match="InternalError.*reached max retries: 3"):
+        store.get_bytes("runs/r/x.bin")
+    assert flaky_s3.requests == 4  # max_attempts tries, the first included
+    flaky_s3.expect([404, 404])
+    assert store.exists("runs/r/missing.bin") is False and flaky_s3.requests == 1  # not retried
+    flaky_s3.expect([403])
+    with pytest.raises(botocore.exceptions.ClientError, match="403"):
+        store.exists("runs/r/x.bin")
+    assert flaky_s3.requests == 1
+    with pytest.raises(ValueError, match="max_attempts must be an integer >= 1"):
+        make_s3_client(flaky_s3.url, max_attempts=0)
+
+
+def test_the_default_s3_store_tries_each_call_8_times(flaky_s3):
+    store = open_store("s3://bucket/gear", endpoint_url=flaky_s3.url)
+    assert store.client.meta.config.retries["mode"] == "standard" and S3_MAX_ATTEMPTS == 8
+    assert (store.client.meta.config.connect_timeout, store.client.meta.config.read_timeout) == (5.0, 60.0)
+    flaky_s3.expect([503] * 20)
+    with pytest.raises(botocore.exceptions.ClientError, match="ServiceUnavailable"):
+        store.get_bytes("runs/r/x.bin")
+    assert flaky_s3.requests == 8
+    dead = S3BlobStore("bucket", client=make_s3_client(f"http://127.0.0.1:{free_port()}", max_attempts=2))
+    with pytest.raises(botocore.exceptions.EndpointConnectionError):  # nothing listens: retried, then raised
+        dead.get_bytes("x")
 
 
 def test_a_local_write_is_atomic(tmp_path):
