@@ -102,8 +102,9 @@ class LabelQueue:
 
     # ---- the queue folder -------------------------------------------------------------
     def refresh_due(self) -> bool:
-        """True when the queue folder is to be listed again (``refresh()`` does store IO)."""
-        return time.monotonic() - self._last_refresh >= self.refresh_s
+        """True when the queue folder is to be listed again (``refresh()`` does store IO)
+        and no thread is listing it already."""
+        return time.monotonic() - self._last_refresh >= self.refresh_s and not self._refresh_lock.locked()
 
     def refresh(self) -> None:
         """Read queue files written since the last listing, if ``refresh_s`` has passed

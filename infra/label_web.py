@@ -142,7 +142,7 @@ class LabelWebServer:
         config = uvicorn.Config(
             self.app, http=functools.partial(LabelPageProtocol, read_timeout_s=self.read_timeout_s,
                                              max_body_bytes=self.max_body_bytes),
-            ws="none", lifespan="on", backlog=BACKLOG, log_config=None, log_level="warning",
+            ws="none", lifespan="on", backlog=BACKLOG, proxy_headers=False, log_config=None, log_level="warning",
             access_log=False,  # the URLs carry the token: never logged
             server_header=False, headers=[("server", "GEARLabels/2.0")], timeout_graceful_shutdown=5)
         self._bound_port = sock.getsockname()[1]
