@@ -26,6 +26,7 @@ $(STAMP): pyproject.toml requirements.lock
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) -r requirements.lock
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) --no-deps -e .
 	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3"
+	MLFLOW_LOGGING_LEVEL=WARNING $(PY) -c "from infra.tracking import empty_store_template; empty_store_template()"
 	touch $(STAMP)
 
 lock:

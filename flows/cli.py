@@ -58,6 +58,7 @@ def set_quiet_defaults() -> None:
     os.environ.setdefault("PREFECT_LOGGING_TO_API_BATCH_INTERVAL", "5")
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")  # no INFO lines through the progress bar
     # one thread count for every library and thread, fixed before torch loads: MKL's
     # dynamic mode would pick its own count by load, and results would then differ
     threads = os.environ.get("GEAR_TORCH_THREADS") or str(max(1, os.cpu_count() or 1))
@@ -135,44 +136,34 @@ def _parse_overrides(items: list[str]) -> dict:
 
 
 def cmd_run(args) -> int:
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from flows.run_progress import RunProgress, start_prefect_server_early
 
-    from flows import progress as progress_events
-    from flows.gear_flow import build_config, check_resumable, gear_run_flow
-    from flows.task_runners import make_task_runner
-    from infra.blob_store import open_store
-    from infra.tracking import check_tracking_uri
-
-    console = Console(stderr=True)
     overrides = _parse_overrides(args.set)
     if args.collectors is not None:
         overrides["collectors"] = args.collectors
-    build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
-    check_tracking_uri(args.tracking_uri)
-    runner = make_task_runner(args.task_runner, args.dask_address, args.dask_workers)  # an unreachable cluster fails here
-    open_store(args.data_dir, endpoint_url=args.s3_endpoint_url)  # an unusable data dir fails here, with its name
-    check_resumable(args.data_dir, args.run_id, args.tracking_uri, args.s3_endpoint_url)  # a corrupt file: here
-    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"),
-                   TimeElapsedColumn(), console=console, transient=False)
-    task_id = bar.add_task(f"{args.env}/{args.method}", total=args.steps, status="starting Prefect + MLflow")
-    state = {"success": float("nan")}
+    with RunProgress(f"{args.env}/{args.method}", args.steps) as progress:
+        server = start_prefect_server_early()  # beside the imports and checks below
+        progress.status("loading torch, Prefect and MLflow")
+        from flows.gear_flow import build_config, check_resumable, gear_run_flow
+        from flows.task_runners import make_task_runner
+        from infra.blob_store import open_store
+        from infra.tracking import check_tracking_uri, prepare_tracking_store
 
-    def on_round(run_id, r, n_rounds, metrics):
-        if "eval_success_rate" in metrics:
-            state["success"] = metrics["eval_success_rate"]
-        labels = int(metrics.get("labels_total", 0))
-        bar.update(task_id, completed=metrics.get("env_steps", 0),
-                   status=f"steps {int(metrics.get('env_steps', 0))}/{args.steps}  success {state['success']:.2f}  labels {labels}")
-
-    progress_events.add_listener(on_round)
-    try:
-        with bar:
-            summary = gear_run_flow.with_options(task_runner=runner)(env=args.env, method=args.method, labeler=args.labeler, steps=args.steps,
-                                    seed=args.seed, data_dir=args.data_dir, tracking_uri=args.tracking_uri,
-                                    run_id=args.run_id, overrides=overrides, s3_endpoint_url=args.s3_endpoint_url)
-    finally:
-        progress_events.remove_listener(on_round)
+        progress.status("checking the run")
+        build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
+        check_tracking_uri(args.tracking_uri)
+        runner = make_task_runner(args.task_runner, args.dask_address, args.dask_workers)  # an unreachable cluster fails here
+        open_store(args.data_dir, endpoint_url=args.s3_endpoint_url)  # an unusable data dir fails here, with its name
+        check_resumable(args.data_dir, args.run_id, args.tracking_uri, args.s3_endpoint_url)  # a corrupt file: here
+        if args.tracking_uri:
+            prepare_tracking_store(args.tracking_uri)
+        progress.status("starting Prefect")
+        server.wait()
+        progress.status("starting the run")
+        summary = gear_run_flow.with_options(task_runner=runner)(
+            env=args.env, method=args.method, labeler=args.labeler, steps=args.steps, seed=args.seed,
+            data_dir=args.data_dir, tracking_uri=args.tracking_uri, run_id=args.run_id, overrides=overrides,
+            s3_endpoint_url=args.s3_endpoint_url)
     print(f"run id:            {summary['run_id']}")
     print(f"MLflow run id:     {summary['mlflow_run_id']}")
     print(f"success from rho0: {summary['final_success_rate']:.2f} (95% interval {summary['final_success_low']:.2f}-"

@@ -38,10 +38,10 @@ from dataclasses import replace
 from prefect import flow, get_run_logger
 
 from flows.overrides import apply_overrides
-from flows.progress import report_progress
 from gear_core.config import RunConfig
 from infra.blob_store import open_store
 from infra.crash_points import crash_point
+from infra.progress import report_phase, report_progress
 from infra.provenance import packages_text, provenance_tags
 from infra.shards import RunStore
 from infra.tracking import (
@@ -261,6 +261,7 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
     """One round of the DAG; returns the round's metrics and, with ``collect_ahead``,
     the next round's collection (already running while this round trains)."""
     c = ctx.config
+    report_phase(ctx.run_id, r, "collecting")
     collected = collected if collected is not None else submit_collection(ctx, r)
     ahead = None
     if c.collect_ahead and 1 <= r < c.n_rounds:
@@ -274,6 +275,7 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
         futures["proximity"] = train_proximity.submit(ctx, r, wait_for=[harvested])
         futures["harvest"] = harvested
     metrics: dict[str, float] = collection_metrics([f.result() for f in collected])
+    report_phase(ctx.run_id, r, "training")
     for name, fut in futures.items():
         out = fut.result()
         if name == "harvest":
@@ -284,6 +286,7 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
             metrics.update(out["metrics"])
     env_steps = steps_through_round(ctx, r)
     if r == 0 or r % c.eval_every_rounds == 0 or r == c.n_rounds:
+        report_phase(ctx.run_id, r, "evaluating")
         evaluated = evaluate.submit(ctx, r, env_steps, wait_for=[futures["policy"]]).result()["metrics"]
         metrics.update(evaluated)
         published = publish_policy.submit(ctx, r, env_steps, evaluated).result()

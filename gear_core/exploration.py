@@ -202,9 +202,11 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
 def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _Proximity | None,
             density: _Density | None, density_threshold: float, candidates: np.ndarray | None,
             config: ExplorationConfig, rng: np.random.Generator, carry: ExplorerCarry,
+            on_step=None, report_every: int = 50,
             ) -> tuple[dict[str, np.ndarray], ExplorerCarry, ExplorationStats]:
     """Runs ``n_steps`` env steps from wherever the env is. ``policy=None`` takes
-    uniformly random actions (the warm start)."""
+    uniformly random actions (the warm start). ``on_step(steps so far)``, if given, is
+    called every ``report_every`` steps (progress display)."""
     spec = env.spec_
     rec = _Recorder(spec.state_dim)
     stats = ExplorationStats()
@@ -244,6 +246,8 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
                     oracle_distance=info["oracle_distance"], success=info["is_success"])
             t += 1
             steps += 1
+            if on_step is not None and steps % report_every == 0:
+                on_step(steps)
             history.append(s2)
             if info["is_success"]:
                 stats.goals_reached += 1

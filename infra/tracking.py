@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import sqlite3
 import tempfile
 import threading
@@ -104,19 +105,64 @@ def prepare_tracking_store(tracking_uri: str) -> None:
                         "moved aside to %s and built again", db, aside.name)
         if not db.exists():
             tmp = db.with_name(f"{db.name}.building-{os.getpid()}-{uuid.uuid4().hex[:6]}")
-            client = MlflowClient(tracking_uri=f"sqlite:///{tmp}")
-            client.search_experiments(max_results=1)  # creates every table
-            engine = getattr(getattr(client._tracking_client, "store", None), "engine", None)
-            if engine is not None:
-                engine.dispose()
+            template = empty_store_template()
+            if template is not None:  # a copy of an empty store at the schema head: no migrations to run
+                shutil.copyfile(template, tmp)
+                _point_default_experiment_here(tmp)
+            else:
+                _build_empty_store(tmp)
             crash_point("mlflow.setup")
-            try:
-                os.link(tmp, db)  # atomic, and never over a store another process made meanwhile
-            except FileExistsError:
-                pass
-            finally:
-                tmp.unlink(missing_ok=True)
+            _link_into_place(tmp, db)
         _PREPARED.add(tracking_uri)
+
+
+def _build_empty_store(path: Path) -> None:
+    """An MLflow SQLite store at ``path`` with every table (MLflow's migrations: seconds)."""
+    client = MlflowClient(tracking_uri=f"sqlite:///{path}")
+    client.search_experiments(max_results=1)  # creates every table
+    engine = getattr(getattr(client._tracking_client, "store", None), "engine", None)
+    if engine is not None:
+        engine.dispose()
+
+
+def _link_into_place(tmp: Path, db: Path) -> None:
+    try:
+        os.link(tmp, db)  # atomic, and never over a store another process made meanwhile
+    except FileExistsError:
+        pass
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _point_default_experiment_here(db: Path) -> None:
+    """MLflow's "Default" experiment of a new store keeps its artifacts under
+    ``./mlruns`` of the process that made the store: the same for a copied template."""
+    con = sqlite3.connect(db)
+    try:
+        con.execute("UPDATE experiments SET artifact_location = ? WHERE experiment_id = 0",
+                    (os.path.abspath(os.path.join("mlruns", "0")),))
+        con.commit()
+    finally:
+        con.close()
+
+
+def empty_store_template() -> Path | None:
+    """An empty MLflow SQLite store at this MLflow's schema head, kept under
+    ``gear_home()/templates/`` and built once (``make install`` builds it), so that a new
+    run's store is a file copy instead of MLflow's migrations. None when the schema
+    head cannot be read (then each store is built by MLflow)."""
+    head = _schema_head()
+    if head is None:
+        return None
+    import mlflow
+
+    path = gear_home() / "templates" / f"mlflow-{mlflow.__version__}-{head}.db"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.building-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+        _build_empty_store(tmp)
+        _link_into_place(tmp, path)
+    return path
 
 
 def default_artifact_root(tracking_uri: str) -> str | None:

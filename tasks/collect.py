@@ -13,6 +13,7 @@ from gear_core.relabel import remove_stationary
 from gear_core.exploration import ExplorationStats, ExplorerCarry, demonstrate, explore
 from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
+from infra.progress import step_reporter
 from infra.shards import ShardKey
 from tasks.buffer import frame_states, load_buffer, shard_frame
 from tasks.context import RunContext, configure_torch
@@ -93,8 +94,12 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
             get_run_logger().warning(
                 f"the {c.warmup_steps} warm-up steps ended the teleoperated demos after {demo_stats.episodes} of "
                 f"{c.demos} trajectories (the last one possibly cut short); raise warmup_steps for all of them")
+    base = c.steps_through_round(round_index - 1) if round_index > 0 else 0
+    on_step = step_reporter(ctx.run_id, round_index, collector, base)
+    done_before = c.collector_steps(round_index, collector) - n  # the demos' steps
     out, carry, stats = explore(env, n, c.method, policy, proximity, density, c.density.threshold, candidates,
-                                c.exploration, rng, carry)
+                                c.exploration, rng, carry,
+                                on_step=(lambda k: on_step(done_before + k)) if on_step else None)
     if demo is not None:
         out = {k: np.concatenate([demo[k], out[k]]) for k in out}
     seconds = time.perf_counter() - started
