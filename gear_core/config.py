@@ -52,7 +52,11 @@ class PolicyConfig:
     the robot, -log(1 - pi(a_blocked | s, g)) for goals g drawn from the buffer's
     states, so no goal's most likely action at s is a move that goes nowhere (0: off;
     blocked steps are never relabelled as a way to reach a goal either way).
-    blocked_batch_size: blocked steps in each update's blocked-move term."""
+    blocked_batch_size: blocked steps in each update's blocked-move term.
+    erase_loops: loop-erased relabelling: a pair (t1, t2) whose stream comes back to
+    state[t1] at a row t <= t2 takes its action (and its steps ahead) from the last such
+    row, so a detour that went round a loop and back is not a way to the goal (the
+    steps' states are compared to 6 decimals: exact revisits, as on Four Rooms' grid)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -65,6 +69,7 @@ class PolicyConfig:
     demo_fraction: float = 0.0
     blocked_weight: float = 1.0
     blocked_batch_size: int = 64
+    erase_loops: bool = True
 
     def __post_init__(self) -> None:
         if not self.blocked_weight >= 0.0:

@@ -8,7 +8,8 @@ from torch import nn
 
 from gear_core.config import PolicyConfig
 from gear_core.networks import GoalConditionedMLP, as_tensor
-from gear_core.relabel import mixed_hindsight_indices, relabel_batch, remove_stationary, stream_ends
+from gear_core.relabel import (erase_loops, mixed_hindsight_indices, next_revisits, relabel_batch, remove_stationary,
+                               stream_ends)
 
 
 class GoalPolicy(nn.Module):
@@ -86,7 +87,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
     ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
-    at one of them. With ``blocked_states`` / ``blocked_actions`` (steps that did not
+    at one of them. With ``config.erase_loops`` the pairs are loop-erased
+    (``relabel.erase_loops``). With ``blocked_states`` / ``blocked_actions`` (steps that did not
     move the robot, kept out of the relabelled rows) and ``config.blocked_weight`` > 0,
     each step adds ``blocked_weight`` times the blocked-move term on a batch of them,
     each with a goal drawn from ``next_states``. Returns the mean loss and the accuracy
@@ -94,6 +96,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
     (the moving average with ``ema``) on up to 512 of them, whatever the weight."""
     ends = stream_ends(stream_ids)
+    revisits = next_revisits(states, stream_ids) if config.erase_loops else None
+    erased = []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
     if use_blocked:
@@ -109,6 +113,9 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     for _ in range(config.updates_per_round):
         t1, t2 = mixed_hindsight_indices(ends, config.relabel_window, config.batch_size, rng, demo_rows,
                                          config.demo_fraction)
+        if revisits is not None:
+            t0, t1 = t1, erase_loops(t1, t2, revisits)
+            erased.append(float((t1 != t0).mean()))
         t1_t = torch.as_tensor(t1)
         if use_blocked:  # one forward pass for both terms
             b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
@@ -133,6 +140,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     policy.eval()
     k = max(1, len(losses) // 10)
     out = {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
+    if erased:
+        out["policy_loops_erased"] = float(np.mean(erased))  # share of the pairs whose t1 moved on
     if blocked_p:
         out["policy_blocked_prob"] = float(np.mean(blocked_p[-k:]))
     if blocked_actions is not None and len(blocked_actions) and len(next_states):

@@ -54,6 +54,39 @@ def mixed_hindsight_indices(ends: np.ndarray, window: int, batch: int, rng: np.r
     return np.concatenate([d1, t1]), np.concatenate([d2, t2])
 
 
+def next_revisits(states: np.ndarray, stream_ids: np.ndarray, decimals: int = 6) -> np.ndarray:
+    """For each row, the next row of the same stream that starts from the same state
+    (equal to ``decimals`` places), or -1 when the stream never comes back to it."""
+    states = np.asarray(states, dtype=np.float64)
+    n = len(states)
+    out = np.full(n, -1, dtype=np.int64)
+    if n < 2:
+        return out
+    key = np.round(states.reshape(n, -1), decimals) + 0.0  # -0.0 sorts as 0.0
+    stream_ids = np.asarray(stream_ids)
+    order = np.lexsort((np.arange(n),) + tuple(key[:, d] for d in reversed(range(key.shape[1]))) + (stream_ids,))
+    a, b = order[:-1], order[1:]
+    same = (stream_ids[a] == stream_ids[b]) & (key[a] == key[b]).all(axis=1)
+    out[a[same]] = b[same]
+    return out
+
+
+def erase_loops(t1: np.ndarray, t2: np.ndarray, revisits: np.ndarray) -> np.ndarray:
+    """Loop-erased hindsight: each t1 moved on to the last row at or before t2 that starts
+    from the same state as t1 (``revisits`` from ``next_revisits``). The steps between
+    went round in a loop back to where t1 started, so the action taken at t1 was no way
+    towards next_state[t2]; the action taken when the robot left that state for the last
+    time is."""
+    t = np.asarray(t1, dtype=np.int64).copy()
+    t2 = np.asarray(t2)
+    while True:
+        nxt = revisits[t]
+        go = (nxt >= 0) & (nxt <= t2)
+        if not go.any():
+            return t
+        t[go] = nxt[go]
+
+
 def relabel_batch(states: np.ndarray, actions: np.ndarray, next_states: np.ndarray, ends: np.ndarray,
                   window: int, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(state, relabelled goal, action) triples for supervised goal-reaching."""

@@ -129,3 +129,41 @@ def test_blocked_weight_is_validated():
         PolicyConfig(blocked_weight=-1.0)
     with pytest.raises(ValueError, match="blocked_batch_size"):
         PolicyConfig(blocked_batch_size=0)
+
+
+# ---- loop-erased relabelling ---------------------------------------------------------------
+def test_next_revisits_and_erase_loops_follow_a_stream_back_to_the_same_state():
+    from gear_core.relabel import erase_loops, next_revisits
+
+    s = np.array([[0.3, -0.3], [0.25, -0.3], [0.3, -0.3], [0.35, -0.3], [0.3, -0.3], [0.25, -0.3]])
+    streams = np.array([0, 0, 0, 0, 1, 1])
+    r = next_revisits(s + 1e-9 * np.arange(6)[:, None], streams)  # equal to 6 decimals counts as equal
+    np.testing.assert_array_equal(r, [2, -1, -1, -1, -1, -1])  # no link from one stream to another
+    # t1 = 0 with t2 = 3: the robot came back to s[0] at row 2: the pair starts there; t2 = 1: no
+    np.testing.assert_array_equal(erase_loops(np.array([0, 0, 1, 4]), np.array([3, 1, 3, 5]), r), [2, 0, 1, 4])
+
+
+def _detour_stream(repeats: int = 40):
+    """From A the robot goes W to B and back E to A twice, then E to G, then W back to A:
+    the data's way from A to G is E, but most of its (A, G) pairs start with a W."""
+    a, b, g = np.array([0.3, -0.3]), np.array([0.25, -0.3]), np.array([0.35, -0.3])
+    loop = [(a, 5, b), (b, 1, a), (a, 5, b), (b, 1, a), (a, 1, g), (g, 5, a)]
+    steps = loop * repeats
+    return (np.array([x[0] for x in steps]), np.array([x[1] for x in steps]), np.array([x[2] for x in steps]), a, g)
+
+
+@pytest.mark.parametrize("erase", [True, False])
+def test_loop_erased_relabelling_takes_the_way_out_of_a_detour(erase):
+    states, actions, next_states, a, g = _detour_stream()
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=300,
+                       batch_size=128, relabel_window=5, relabel_discount=1.0, erase_loops=erase, lr=3e-3)
+    torch.manual_seed(0)
+    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    metrics = train_policy(policy, opt, states, actions, next_states, np.zeros(len(actions), dtype=np.int64), cfg,
+                           np.random.default_rng(0))
+    greedy = int(policy.act(a, g, np.random.default_rng(0), temperature=0.0)[0])
+    if erase:  # the pairs that went round the loop start at its last visit of A: E
+        assert greedy == 1 and metrics["policy_loops_erased"] > 0.2
+    else:  # plain hindsight: W, into a loop that a greedy policy never leaves
+        assert greedy == 5 and "policy_loops_erased" not in metrics
