@@ -53,8 +53,10 @@ system-deps:
 run: $(STAMP)
 	$(VENV)/bin/gear run
 
+# Two test processes side by side (pytest-xdist), each test file in one of them (its
+# module fixtures are built once); PYTEST_ARGS adds options, e.g. PYTEST_ARGS="-n 0 -x".
 test: $(STAMP) system-deps
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(PY) bench/env_speed.py

@@ -4,7 +4,8 @@
 
 Runs ``gear run --steps 2000`` (the warm start and one round, Four Rooms, GEAR, oracle
 labels) ``repeats`` times from the source tree ``--src`` (default: this checkout), each
-in a fresh data dir and a fresh ``PREFECT_HOME``, and measures the command's wall time
+in a fresh data dir and a fresh ``PREFECT_HOME`` (one ``GEAR_HOME`` for all, prepared as
+``make install`` prepares it), and measures the command's wall time
 from outside. Start-up + shut-down = wall - the rounds' own time (``time_round_s`` of
 each round's record: collection, training, evaluation, labels). The share of ``make
 run`` is that cost over the projected wall of the 30-round default run (start-up +
@@ -28,10 +29,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def one_run(src: Path, python: str, threads: str) -> dict:
+def one_run(src: Path, python: str, threads: str, gear_home: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="gear-startup-") as tmp:
         env = dict(os.environ, PYTHONPATH=str(src), PREFECT_HOME=f"{tmp}/prefect", GEAR_TORCH_THREADS=threads,
-                   GEAR_HOME=f"{tmp}/gear-home")
+                   GEAR_HOME=gear_home)
         env.pop("PREFECT_API_URL", None)
         cmd = [python, "-P", "-c", "import sys; from flows.entry import main; sys.exit(main())",
                "run", "--steps", "2000", "--data-dir", f"{tmp}/data", "--run-id", "startup"]
@@ -62,9 +63,14 @@ def main() -> int:
     python = str(ROOT / ".venv/bin/python")
     trees = {"this": args.src} | ({"baseline": args.baseline_src} if args.baseline_src else {})
     rows: dict[str, list[dict]] = {k: [] for k in trees}
+    gear_home = tempfile.mkdtemp(prefix="gear-startup-home-")  # shared, as a machine's ~/.local/share/gear
+    for src in trees.values():  # what `make install` does: the empty MLflow store template, where the tree has one
+        subprocess.run([python, "-c", "import infra.tracking as t; getattr(t, 'empty_store_template', lambda: 0)()"],
+                       cwd=src, env=dict(os.environ, GEAR_HOME=gear_home, PYTHONPATH=str(src),
+                                         MLFLOW_LOGGING_LEVEL="WARNING"), check=True)
     for i in range(args.repeats):
         for name, src in trees.items():
-            row = one_run(src, python, args.threads)
+            row = one_run(src, python, args.threads, gear_home)
             rows[name].append(row)
             print(f"{name:8s} #{i + 1}: wall {row['wall_s']:.1f} s, rounds {row['round0_s']:.1f} + {row['round1_s']:.1f} s, "
                   f"start-up + shut-down {row['startup_shutdown_s']:.1f} s", flush=True)

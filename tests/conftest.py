@@ -4,7 +4,10 @@ import os
 
 from flows.cli import set_quiet_defaults
 
-os.environ.setdefault("GEAR_TORCH_THREADS", "2")
+# one torch thread a test process: `make test` runs two test processes side by side
+# (pytest-xdist) on this 2-core machine, and two OpenMP threads of each on busy cores
+# wait on each other (a proximity fit took 59 s instead of 2 s)
+os.environ.setdefault("GEAR_TORCH_THREADS", "1")
 set_quiet_defaults()
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
