@@ -4,8 +4,9 @@
 
 Runs ``gear run --steps 2000`` (the warm start and one round, Four Rooms, GEAR, oracle
 labels) ``repeats`` times from the source tree ``--src`` (default: this checkout), each
-in a fresh data dir and a fresh ``PREFECT_HOME`` (one ``GEAR_HOME`` for all, prepared as
-``make install`` prepares it), and measures the command's wall time
+in a fresh data dir, with one ``GEAR_HOME`` (prepared as ``make install`` prepares it)
+and one ``PREFECT_HOME`` per tree (after one untimed warm-up run that builds Prefect's
+database, as a user's first run does), and measures the command's wall time
 from outside. Start-up + shut-down = wall - the rounds' own time (``time_round_s`` of
 each round's record: collection, training, evaluation, labels). The share of ``make
 run`` is that cost over the projected wall of the 30-round default run (start-up +
@@ -29,9 +30,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def one_run(src: Path, python: str, threads: str, gear_home: str) -> dict:
+def one_run(src: Path, python: str, threads: str, gear_home: str, prefect_home: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="gear-startup-") as tmp:
-        env = dict(os.environ, PYTHONPATH=str(src), PREFECT_HOME=f"{tmp}/prefect", GEAR_TORCH_THREADS=threads,
+        env = dict(os.environ, PYTHONPATH=str(src), PREFECT_HOME=prefect_home, GEAR_TORCH_THREADS=threads,
                    GEAR_HOME=gear_home)
         env.pop("PREFECT_API_URL", None)
         cmd = [python, "-P", "-c", "import sys; from flows.entry import main; sys.exit(main())",
@@ -68,9 +69,12 @@ def main() -> int:
         subprocess.run([python, "-c", "import infra.tracking as t; getattr(t, 'empty_store_template', lambda: 0)()"],
                        cwd=src, env=dict(os.environ, GEAR_HOME=gear_home, PYTHONPATH=str(src),
                                          MLFLOW_LOGGING_LEVEL="WARNING"), check=True)
+    prefect_homes = {name: tempfile.mkdtemp(prefix=f"gear-startup-prefect-{name}-") for name in trees}
+    for name, src in trees.items():  # a user's first run also builds Prefect's database: not counted
+        one_run(src, python, args.threads, gear_home, prefect_homes[name])
     for i in range(args.repeats):
         for name, src in trees.items():
-            row = one_run(src, python, args.threads, gear_home)
+            row = one_run(src, python, args.threads, gear_home, prefect_homes[name])
             rows[name].append(row)
             print(f"{name:8s} #{i + 1}: wall {row['wall_s']:.1f} s, rounds {row['round0_s']:.1f} + {row['round1_s']:.1f} s, "
                   f"start-up + shut-down {row['startup_shutdown_s']:.1f} s", flush=True)

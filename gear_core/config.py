@@ -163,6 +163,14 @@ class ExplorationConfig:
                              f"and epsilon in [0, 1]; got {self.random_steps}, {self.action_temperature}, {self.epsilon}")
 
 
+# Fields added after runs were stored, with the value that does what the code did
+# before them: a resumed run keeps its behaviour (a new run gets the dataclass default).
+LEGACY_VALUES: dict[str, dict] = {
+    "policy": {"blocked_weight": 0.0, "erase_loops": False},
+    "exploration": {"keep_blocked": False},
+}
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One training run.
@@ -304,6 +312,10 @@ class RunConfig:
         prox = dict(d.pop("proximity"))
         prox["network"] = net(prox["network"])
         dens = DensityConfig(**d.pop("density"))
-        expl = ExplorationConfig(**d.pop("exploration"))
+        expl = dict(d.pop("exploration"))
+        for section, values in ((pol, LEGACY_VALUES["policy"]), (expl, LEGACY_VALUES["exploration"])):
+            for key, value in values.items():
+                section.setdefault(key, value)  # a config stored before the field existed: the old behaviour
+        expl = ExplorationConfig(**expl)
         return RunConfig(**d, policy=PolicyConfig(**pol), proximity=ProximityConfig(**prox),
                          density=dens, exploration=expl)
