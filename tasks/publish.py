@@ -37,14 +37,10 @@ def model_requirements() -> list[str]:
     return out
 
 
-def eval_rounds_before(config, round_index: int) -> list[int]:
-    """The rounds before ``round_index`` that evaluated, newest first."""
-    return [r for r in range(round_index - 1, -1, -1) if r == 0 or r % config.eval_every_rounds == 0]
-
-
 def previous_deployable(ctx: RunContext, round_index: int) -> dict | None:
-    """The deployable choice recorded by the last evaluation before ``round_index``."""
-    for r in eval_rounds_before(ctx.config, round_index):
+    """The deployable choice recorded by the last evaluation before ``round_index`` (any
+    round may have evaluated: the last round of a budget that a resume later raised)."""
+    for r in range(round_index - 1, -1, -1):  # usually found within eval_every_rounds reads
         record = ctx.store.read_record(record_name("publish", r))
         if record is not None:
             return record["deployable"]
