@@ -1,6 +1,7 @@
 # Prefect deployments of the GEAR pipeline.
 #
-#   prefect server start --background; export PREFECT_API_URL=http://127.0.0.1:4200/api
+#   nohup prefect server start > prefect-server.log 2>&1 &  # (README: not --background)
+#   export PREFECT_API_URL=http://127.0.0.1:4200/api
 #   prefect work-pool create gear --type process     # once
 #   prefect deploy --all                             # from the project folder
 #   prefect worker start --pool gear                 # one or more workers

@@ -13,6 +13,8 @@ project's ``.venv``. Then it checks, against the server's API:
    scheduled;
 3. the README's resume command (the second block, with the real schedule id) turns the
    schedule on (it is paused again afterwards);
+4. the server still answers after the round (a server started with ``--background``
+   dies at its first log line);
 
 and stops everything it started (the flow run is cancelled, the worker killed, the
 server stopped). Exit status 0 when every check holds; each check prints a line.

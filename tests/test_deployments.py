@@ -43,7 +43,9 @@ def test_the_readme_steps_start_a_server_and_name_real_deployments():
         sys.path.pop(0)
     steps, resume = readme_blocks()[:2]
     lines = [line.split("#")[0].strip() for line in steps.splitlines()]
-    assert lines.index("prefect server start --background") < lines.index("prefect work-pool create gear --type process")
+    server = next(i for i, line in enumerate(lines) if "prefect server start" in line)
+    assert "--background" not in lines[server]  # its server dies at its first log line (README)
+    assert server < lines.index("prefect work-pool create gear --type process")
     assert "export PREFECT_API_URL=http://127.0.0.1:4200/api" in lines
     names = set()
     for d in DEPLOYMENTS:
