@@ -12,6 +12,9 @@ rho_0 with ``gear_core.evaluation.evaluate_policy`` (the task goal commanded, th
 evaluation horizon), sampled at ``--temperature`` (1.0: the run's reported
 ``eval_success_rate``) and greedy; the same seed for every checkpoint.
 
+``--centre-start`` also rolls the policy out from exactly the centre of rho_0 (the
+backward goal, on the 0.05 grid the collection's states lie on), without rho_0's noise.
+
 ``--diagnose`` rolls the greedy policy out again, keeping the trajectories, and sorts
 each failed episode by how it ends: ``stuck`` (its last step did not move the robot: the
 argmax action at the final state is blocked, e.g. a push straight into a wall, or the
@@ -115,6 +118,27 @@ def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.rando
             "stuck_cells": dict(sorted(stuck_cells.items(), key=lambda kv: -kv[1])[:5])}
 
 
+def success_from(env_name: str, policy, start: np.ndarray, episodes: int, temperature: float,
+                 rng: np.random.Generator) -> int:
+    """Successes of ``episodes`` rollouts that all start exactly at ``start`` (the centre of
+    rho_0, a state of the collection's grid) instead of rho_0 samples: the policy on the
+    states it was trained on, without the evaluation's start noise."""
+    envs = [make_env(env_name) for _ in range(episodes)]
+    goal = envs[0].forward_goal
+    for env in envs:
+        env.reset(seed=int(rng.integers(2**31)), options={"state": np.asarray(start, dtype=np.float64), "goal": goal})
+    active = np.ones(episodes, dtype=bool)
+    for _ in range(envs[0].spec_.eval_horizon):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        states = np.stack([envs[i].state for i in idx])
+        for i, a in zip(idx, policy.act(states, np.broadcast_to(goal, states.shape), rng, temperature=temperature)):
+            if envs[i].step(int(a))[4]["is_success"]:
+                active[i] = False
+    return int((~active).sum())
+
+
 def fmt(successes: int, n: int) -> str:
     lo, hi = wilson_interval(successes, n)
     return f"{successes / n:.2f} [{lo:.2f}, {hi:.2f}]"
@@ -127,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--temperature", type=float, default=1.0, help="the sampled evaluation's temperature")
     ap.add_argument("--every", type=int, default=1, help="evaluate every n-th checkpoint (and the last)")
     ap.add_argument("--diagnose", action="store_true", help="sort the greedy failures by how they end")
+    ap.add_argument("--centre-start", action="store_true",
+                    help="also roll out from exactly the centre of rho_0 (no start noise), sampled and greedy")
     ap.add_argument("--seed", type=int, default=12345)
     ap.add_argument("--json", type=Path, help="write the rows here too")
     args = ap.parse_args(argv)
@@ -140,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         chosen = [c for i, c in enumerate(cks) if i % args.every == 0 or i == len(cks) - 1]
         print(f"\n## {run_dir}  (env {env_name}, seed {cfg.get('seed')}, {args.episodes} episodes from rho_0)\n")
         head = "| round | env steps | sampled T={:g} [95% CI] | greedy [95% CI] |".format(args.temperature)
+        if args.centre_start:
+            head += " from the rho_0 centre: sampled / greedy |"
         if args.diagnose:
             head += " greedy failures: stuck / cycle / wander | stuck on (action: n) | stuck at (state: n) |"
         print(head)
@@ -157,6 +185,12 @@ def main(argv: list[str] | None = None) -> int:
                    "episodes": args.episodes}
             line = (f"| {r} | {row['env_steps']} | {fmt(res['sampled'], args.episodes)} | "
                     f"{fmt(res['greedy'], args.episodes)} |")
+            if args.centre_start:
+                centre = make_env(env_name).backward_goal
+                c = [success_from(env_name, policy, centre, args.episodes, t, np.random.default_rng(args.seed))
+                     for t in (args.temperature, 0.0)]
+                row["centre_sampled"], row["centre_greedy"] = c[0] / args.episodes, c[1] / args.episodes
+                line += f" {c[0] / args.episodes:.2f} / {c[1] / args.episodes:.2f} |"
             if args.diagnose:
                 d = classify_greedy_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed))
                 k = d["kinds"]
