@@ -8,9 +8,10 @@ tasks of this process; with Dask workers, once a round), names what the round is
 and shows an ETA from the env steps per second of the rounds done so far (training and
 evaluation included), once two rounds have finished.
 
-Prefect's temporary API server (started when no ``PREFECT_API_URL`` is set) takes
-seconds to come up; ``start_prefect_server_early`` starts it in a thread at once, so
-that it comes up while the CLI imports and checks, instead of after."""
+Prefect's temporary API server (started when no ``PREFECT_API_URL`` is configured) takes
+seconds to come up; ``start_prefect_server_early`` spawns it before Prefect is even
+imported, so that it comes up on the other core while the CLI imports and checks,
+instead of after (``EarlyServer``)."""
 
 from __future__ import annotations
 
@@ -105,18 +106,97 @@ class RunProgress:
                 self.bar.update(self.task, completed=steps, status=self._line(steps), eta_end=eta_end)
 
 
+def user_api_url() -> str | None:
+    """A Prefect API URL the user configured, read without importing Prefect: the
+    environment, the active profile (``$PREFECT_PROFILES_PATH`` or
+    ``$PREFECT_HOME/profiles.toml``), ``prefect.toml`` / ``pyproject.toml`` /
+    ``.env`` in the working folder. Any of these keeps gear off its own server."""
+    import os
+    import tomllib
+    from pathlib import Path
+
+    if os.environ.get("PREFECT_API_URL"):
+        return os.environ["PREFECT_API_URL"]
+    home = Path(os.environ.get("PREFECT_HOME") or "~/.prefect").expanduser()
+    profiles = Path(os.environ.get("PREFECT_PROFILES_PATH") or home / "profiles.toml").expanduser()
+    try:
+        data = tomllib.loads(profiles.read_text())
+        active = os.environ.get("PREFECT_PROFILE") or data.get("active", "ephemeral")
+        url = data.get("profiles", {}).get(active, {}).get("PREFECT_API_URL")
+        if url:
+            return url
+    except (OSError, ValueError):
+        pass
+    for name, table in (("prefect.toml", ()), ("pyproject.toml", ("tool", "prefect"))):
+        try:
+            data = tomllib.loads(Path(name).read_text())
+        except (OSError, ValueError):
+            continue
+        for key in table:
+            data = data.get(key, {})
+        if isinstance(data.get("api"), dict) and data["api"].get("url"):
+            return data["api"]["url"]
+    try:
+        for line in Path(".env").read_text().splitlines():
+            if line.strip().startswith("PREFECT_API_URL="):
+                return line.split("=", 1)[1].strip().strip("'\"") or None
+    except OSError:
+        pass
+    return None
+
+
 class EarlyServer:
-    """Prefect's temporary server, being started in a thread; ``wait()`` before the flow."""
+    """Prefect's temporary API server, started before Prefect is imported.
+
+    In a fresh ``gear`` process (Prefect not imported yet, no API URL configured) the
+    server is spawned at once as a subprocess (the command Prefect's own temporary
+    server runs), so that it comes up on the other core while this process imports
+    torch, Prefect and MLflow; ``PREFECT_API_URL`` then points everything (this process,
+    Dask workers) at it, and it is stopped at exit. Where Prefect is imported already
+    (a Python caller, the tests' harness), Prefect's own temporary server is started in
+    a thread instead, if its settings call for one."""
 
     def __init__(self) -> None:
-        self.error: BaseException | None = None
-        self.started = False
-        # the caller's context (a test harness's temporary settings live in a context variable)
-        self._thread = threading.Thread(target=contextvars.copy_context().run, args=(self._start,),
-                                        name="gear-prefect-server", daemon=True)
-        self._thread.start()
+        import os
+        import sys
 
-    def _start(self) -> None:
+        self.error: BaseException | None = None
+        self.process = None
+        self.url: str | None = None
+        self._thread = None
+        if "prefect" in sys.modules:
+            # the caller's context (a test harness's temporary settings live in a context variable)
+            self._thread = threading.Thread(target=contextvars.copy_context().run, args=(self._start_in_thread,),
+                                            name="gear-prefect-server", daemon=True)
+            self._thread.start()
+        elif user_api_url() is None and os.environ.get("PREFECT_SERVER_ALLOW_EPHEMERAL_MODE", "").lower() \
+                not in ("0", "false"):
+            self._spawn()
+
+    def _spawn(self) -> None:
+        import atexit
+        import importlib.util
+        import os
+        import socket
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        package = Path(importlib.util.find_spec("prefect").origin).parent
+        env = dict(os.environ, PREFECT_UI_ENABLED="0", PREFECT__SERVER_EPHEMERAL="1", PREFECT__SERVER_FINAL="1")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "--app-dir", str(package.parent), "--factory",
+             "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(port),
+             "--log-level", "error", "--lifespan", "on"], env=env, stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL)  # its errors still reach stderr
+        atexit.register(self.stop)
+        self.url = f"http://127.0.0.1:{port}/api"
+        os.environ["PREFECT_API_URL"] = self.url  # read by Prefect when it is imported, inherited by workers
+
+    def _start_in_thread(self) -> None:
         try:
             from prefect.settings import get_current_settings
 
@@ -126,14 +206,47 @@ class EarlyServer:
             from prefect.server.api.server import SubprocessASGIServer
 
             SubprocessASGIServer().start()  # the one Prefect's client starts: it finds it running
-            self.started = True
         except BaseException as exc:  # re-raised by wait(), in the caller's thread
             self.error = exc
 
-    def wait(self) -> None:
-        self._thread.join()
+    def wait(self, timeout_s: float | None = None) -> None:
+        """Until the server answers (or the thread's start is done); raises if it failed."""
+        import os
+        import urllib.request
+
+        if self._thread is not None:
+            self._thread.join()
         if self.error is not None:
             raise self.error
+        if self.process is None:
+            return
+        limit = timeout_s or float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120"))
+        deadline = time.monotonic() + limit
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"Prefect's temporary server ended with exit code {self.process.returncode} "
+                                   "before it answered")
+            try:
+                with urllib.request.urlopen(f"{self.url}/health", timeout=2) as response:
+                    if response.status == 200:
+                        return
+            except OSError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"Prefect's temporary server did not answer within {limit:.0f} s "
+                           "(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS)")
+
+    def stop(self) -> None:
+        import os
+
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=5)
+            except Exception:
+                self.process.kill()
+        if self.url and os.environ.get("PREFECT_API_URL") == self.url:
+            del os.environ["PREFECT_API_URL"]
 
 
 def start_prefect_server_early() -> EarlyServer:
