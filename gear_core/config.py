@@ -56,7 +56,8 @@ class PolicyConfig:
     erase_loops: loop-erased relabelling: a pair (t1, t2) whose stream comes back to
     state[t1] at a row t <= t2 takes its action (and its steps ahead) from the last such
     row, so a detour that went round a loop and back is not a way to the goal (the
-    steps' states are compared to 6 decimals: exact revisits, as on Four Rooms' grid)."""
+    steps' states are compared to 6 decimals: exact revisits, as on Four Rooms' grid).
+    Off by default: measured only together with exploration.keep_blocked (bench/RESULTS.md)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -69,7 +70,7 @@ class PolicyConfig:
     demo_fraction: float = 0.0
     blocked_weight: float = 1.0
     blocked_batch_size: int = 64
-    erase_loops: bool = True
+    erase_loops: bool = False
 
     def __post_init__(self) -> None:
         if not self.blocked_weight >= 0.0:
@@ -139,7 +140,9 @@ class ExplorationConfig:
         stored (the GEAR code's cut).
     keep_blocked: steps that did not move the robot (next state == state: a push into a
         wall, the no-op) are stored too, cut or not, so the policy learns those moves go
-        nowhere (issue 15); off, they are dropped (the GEAR code)."""
+        nowhere (``policy.blocked_weight``; issue 15); off (the default, the GEAR code's
+        way), they are dropped. Off by default: on Four Rooms seed 1 it cost the sampled
+        rate from rho_0 (bench/RESULTS.md, "Greedy mode and stability")."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -151,7 +154,7 @@ class ExplorationConfig:
     goal_as_candidate: bool = False
     episode_length: int = 0
     cut_stalled: bool = True
-    keep_blocked: bool = True
+    keep_blocked: bool = False
 
     def __post_init__(self) -> None:
         if self.episode_length < 0:

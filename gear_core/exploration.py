@@ -14,7 +14,7 @@ threshold over the last ``stop_window`` steps) it takes H random actions, and th
 ``stop_window - 1`` steps before the stop are not stored (the GEAR code's cut: steps
 that went nowhere, e.g. turning back and forth, would otherwise be relabelled as the way
 to wherever the robot went next). Steps that did not move the robot (a push straight
-into a wall, the no-op) are stored when ``keep_blocked`` (the default), cut or not, and
+into a wall, the no-op) are stored when ``keep_blocked`` (off by default), cut or not, and
 recognised on read by ``next_state == state`` (``relabel.remove_stationary``): they are
 no way to reach another state, so they are never relabelled as one, but they teach the
 policy that the move goes nowhere (``policy.train_policy``'s blocked-move term); without
