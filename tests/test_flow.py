@@ -52,10 +52,10 @@ def test_shards_are_written_and_readable_with_pandas(tiny_run):
     assert {"obs_0", "obs_1", "next_obs_0", "action", "goal_0", "subgoal_0", "random_exploration",
             "episode", "step", "direction", "oracle_distance"} <= set(df.columns)
     assert df["action"].between(0, 8).all()
-    # steps that did not move the robot (a no-op, a push into a wall) are kept for the
-    # policy's blocked-move term (exploration.keep_blocked); most steps move it
+    # by default (exploration.keep_blocked off) steps that did not move the robot are
+    # not stored: every row moved it
     moved = np.hypot(df["next_obs_0"] - df["obs_0"], df["next_obs_1"] - df["obs_1"])
-    assert 0.5 < (moved > 0).mean() < 1.0
+    assert (moved > 0).all()
     # reset-free: each shard starts where the previous one ended
     first = [pd.read_parquet(f).iloc[0] for f in files]
     last = [pd.read_parquet(f).iloc[-1] for f in files]
