@@ -1,8 +1,9 @@
 """What differs between two stored runs: the check behind the crash tests (a run killed
 and resumed must equal the same run left alone).
 
-Compared: every trajectory shard, checkpoint and comparison request (bytes), the labels
-(every column but ``created_at``, the wall-clock time of the answer), and the MLflow
+Compared: every trajectory shard, checkpoint, comparison request and evaluation-rollout
+file (bytes), the labels (every column but ``created_at``, the wall-clock time of the
+answer), and the MLflow
 metric histories: every key at every step exactly once, with equal values except the
 wall-clock timings (``wall_seconds``, ``time_*``), whose presence is still compared.
 Also: exactly one MLflow run per run id, and its status; the logged policy models and
@@ -84,7 +85,7 @@ def diff_runs(data_a: str, data_b: str, run_id: str, endpoint_url: str | None = 
     """Run ``run_id`` under data dir ``data_a`` against the same run id under ``data_b``."""
     out = RunDiff()
     a, b = (RunStore(open_store(d, endpoint_url=endpoint_url), run_id) for d in (data_a, data_b))
-    for folder in ("trajectories", "checkpoints", "requests"):
+    for folder in ("trajectories", "checkpoints", "requests", "evaluations"):
         fa, fb = _files(a, folder), _files(b, folder)
         for name in sorted(set(fa) | set(fb)):
             if name not in fa or name not in fb:
