@@ -17,6 +17,13 @@ def _xy(points: Sequence[Point]) -> tuple[np.ndarray, np.ndarray]:
     return np.array([p[0] for p in pts], dtype=float), np.array([p[1] for p in pts], dtype=float)
 
 
+def env_steps_formatter():
+    """Tick labels for an env-step axis: 500, 1k, 2.5k, 30k (shared with the sweep figure)."""
+    from matplotlib.ticker import FuncFormatter
+
+    return FuncFormatter(lambda v, _: f"{v / 1000:g}k" if abs(v) >= 1000 else f"{v:g}")
+
+
 def success_curve_png(title: str, sampled: Sequence[Point], low: Sequence[Point] = (), high: Sequence[Point] = (),
                       greedy: Sequence[Point] = (), deployable_step: int | None = None, episodes: int | None = None,
                       dpi: int = 110) -> bytes:
@@ -26,7 +33,6 @@ def success_curve_png(title: str, sampled: Sequence[Point], low: Sequence[Point]
         raise ValueError("success_curve_png needs at least one evaluation, got none")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.ticker import FuncFormatter
 
     fig = Figure(figsize=(6.4, 4.0))
     FigureCanvasAgg(fig)
@@ -51,7 +57,7 @@ def success_curve_png(title: str, sampled: Sequence[Point], low: Sequence[Point]
     ax.set_ylabel("success rate from rho_0")
     ax.set_ylim(0.0, 1.05)
     ax.grid(True, alpha=0.3)
-    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1000:g}k" if abs(v) >= 1000 else f"{v:g}"))
+    ax.xaxis.set_major_formatter(env_steps_formatter())
     ax.legend(loc="lower right", fontsize=9, frameon=True)
     fig.tight_layout()
     buf = io.BytesIO()

@@ -148,7 +148,7 @@ def success_curve_figure(curves: Mapping[str, Mapping[str, Mapping[object, Curve
     import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.ticker import FuncFormatter
+    from infra.run_figures import env_steps_formatter
 
     envs = list(curves)
     if not envs:
@@ -172,7 +172,7 @@ def success_curve_figure(curves: Mapping[str, Mapping[str, Mapping[object, Curve
             ax.set_xlabel("env steps")
             ax.set_ylim(0.0, 1.05)
             ax.grid(True, alpha=0.3)
-            ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"))
+            ax.xaxis.set_major_formatter(env_steps_formatter())
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(loc="best", frameon=True)
         axes[0][0].set_ylabel("success rate from rho_0")

@@ -10,7 +10,6 @@ from it."""
 from __future__ import annotations
 
 import time
-from importlib import metadata
 
 from prefect import task
 from prefect.cache_policies import NO_CACHE
@@ -19,6 +18,7 @@ from infra.checkpoints import policy_to_bytes
 from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
 from infra.mlflow_models import PolicyModelInfo, log_policy_model, register_deployable, registered_model_name
+from infra.provenance import package_versions
 from tasks.context import RunContext
 from tasks.models import latest_key, load_latest_policy
 from tasks.records import record_name
@@ -28,13 +28,7 @@ MODEL_PACKAGES = ("torch", "numpy", "pandas", "mlflow", "gear-pipeline")
 
 def model_requirements() -> list[str]:
     """Pinned requirements of a logged policy (the versions this process runs)."""
-    out = []
-    for name in MODEL_PACKAGES:
-        try:
-            out.append(f"{name}=={metadata.version(name).split('+')[0]}")
-        except metadata.PackageNotFoundError:
-            continue
-    return out
+    return [f"{name}=={version.split('+')[0]}" for name, version in package_versions(MODEL_PACKAGES).items()]
 
 
 def previous_deployable(ctx: RunContext, round_index: int) -> dict | None:

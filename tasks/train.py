@@ -60,9 +60,12 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
     moved, blocked = split_blocked(buf.states, buf.next_states)  # steps that did not move: never relabelled
-    metrics = gcsl_train(policy, optimizer, buf.states[moved], buf.actions[moved], buf.next_states[moved],
-                         buf.stream_ids[moved], c.policy, rng, ema=ema, teleop=buf.teleop[moved],
-                         blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked])
+    rows = (buf.states, buf.actions, buf.next_states, buf.stream_ids, buf.teleop)
+    if len(blocked):  # (without blocked steps, the default, the buffer is used as it is: no copy a round)
+        rows = tuple(a[moved] for a in rows)
+    states, actions, next_states, streams, teleop = rows
+    metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, c.policy, rng, ema=ema,
+                         teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked])
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))
     metrics["time_train_policy_s"] = time.perf_counter() - started
