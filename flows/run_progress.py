@@ -15,7 +15,6 @@ instead of after (``EarlyServer``)."""
 
 from __future__ import annotations
 
-import contextvars
 import threading
 import time
 
@@ -153,24 +152,17 @@ class EarlyServer:
     server runs), so that it comes up on the other core while this process imports
     torch, Prefect and MLflow; ``PREFECT_API_URL`` then points everything (this process,
     Dask workers) at it, and it is stopped at exit. Where Prefect is imported already
-    (a Python caller, the tests' harness), Prefect's own temporary server is started in
-    a thread instead, if its settings call for one."""
+    (a Python caller, the tests' harness) nothing is started here: Prefect's settings
+    are already read, and Prefect starts its own server when the flow needs one."""
 
     def __init__(self) -> None:
         import os
         import sys
 
-        self.error: BaseException | None = None
         self.process = None
         self.url: str | None = None
-        self._thread = None
-        if "prefect" in sys.modules:
-            # the caller's context (a test harness's temporary settings live in a context variable)
-            self._thread = threading.Thread(target=contextvars.copy_context().run, args=(self._start_in_thread,),
-                                            name="gear-prefect-server", daemon=True)
-            self._thread.start()
-        elif user_api_url() is None and os.environ.get("PREFECT_SERVER_ALLOW_EPHEMERAL_MODE", "").lower() \
-                not in ("0", "false"):
+        allowed = os.environ.get("PREFECT_SERVER_ALLOW_EPHEMERAL_MODE", "").lower() not in ("0", "false")
+        if "prefect" not in sys.modules and allowed and user_api_url() is None:
             self._spawn()
 
     def _spawn(self) -> None:
@@ -196,28 +188,11 @@ class EarlyServer:
         self.url = f"http://127.0.0.1:{port}/api"
         os.environ["PREFECT_API_URL"] = self.url  # read by Prefect when it is imported, inherited by workers
 
-    def _start_in_thread(self) -> None:
-        try:
-            from prefect.settings import get_current_settings
-
-            settings = get_current_settings()
-            if settings.api.url or not settings.server.ephemeral.enabled:
-                return  # a server of the user's (or a test harness's), or none allowed
-            from prefect.server.api.server import SubprocessASGIServer
-
-            SubprocessASGIServer().start()  # the one Prefect's client starts: it finds it running
-        except BaseException as exc:  # re-raised by wait(), in the caller's thread
-            self.error = exc
-
     def wait(self, timeout_s: float | None = None) -> None:
-        """Until the server answers (or the thread's start is done); raises if it failed."""
+        """Until the spawned server answers; raises if it ended or did not answer in time."""
         import os
         import urllib.request
 
-        if self._thread is not None:
-            self._thread.join()
-        if self.error is not None:
-            raise self.error
         if self.process is None:
             return
         limit = timeout_s or float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120"))
