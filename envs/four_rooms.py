@@ -42,6 +42,23 @@ WALLS = np.array(
 )
 BOUND = 0.6
 STEP = 0.05
+
+
+def _sealed_at_the_edge(walls: np.ndarray, bound: float) -> np.ndarray:
+    """The walls as moves and paths meet them: an end on the arena's edge is carried a
+    step past it. Passing exactly through a wall's end is allowed (a door's corner), so
+    without this a move along the edge went through the end of a wall that meets it:
+    ``move((0.6, -0.05), N)`` reached (0.6, 0.0) and the next N (0.6, 0.05), a door that
+    is not there (and the oracle's paths went through it too)."""
+    sealed = walls.copy()
+    for end in (slice(0, 2), slice(2, 4)):
+        pts = sealed[:, end]
+        on_edge = np.isclose(np.abs(pts), bound)
+        pts[on_edge] = np.sign(pts[on_edge]) * (bound + STEP)
+    return sealed
+
+
+BLOCKING_WALLS = _sealed_at_the_edge(WALLS, BOUND)
 # action 0 is the no-op, then the 8 directions counter-clockwise from east
 ACTION_DELTAS = np.array(
     [[0, 0], [1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]],
@@ -75,11 +92,14 @@ RHO0_NOISE = 0.02
 class FourRoomsEnv(GoalEnv):
     spec_ = FOUR_ROOMS_SPEC
 
-    def __init__(self, render_mode: str | None = "rgb_array") -> None:
+    def __init__(self, render_mode: str | None = "rgb_array", edge_gaps: bool = False) -> None:
+        """``edge_gaps``: the dynamics before the walls were sealed at the arena's edge
+        (``gear/FourRooms-v0``; kept so that data stored then can be reproduced)."""
         super().__init__(render_mode=render_mode)
         self._pos = self.backward_goal.copy()
+        self._walls = WALLS if edge_gaps else BLOCKING_WALLS
         self._corners = free_corners(WALLS, BOUND)
-        self._corner_dist = pairwise_corner_distances(self._corners, WALLS)
+        self._corner_dist = pairwise_corner_distances(self._corners, self._walls)
 
     # ---- state ----------------------------------------------------------------------
     def _set_state(self, state: np.ndarray) -> None:
@@ -91,7 +111,7 @@ class FourRoomsEnv(GoalEnv):
         return self._pos
 
     def _apply_action(self, action: int) -> None:
-        self._pos = move(self._pos, ACTION_DELTAS[action])
+        self._pos = move(self._pos, ACTION_DELTAS[action], self._walls)
 
     def sample_rho0(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
         shape = (2,) if n is None else (n, 2)
@@ -100,20 +120,20 @@ class FourRoomsEnv(GoalEnv):
     # ---- the synthetic human ----------------------------------------------------------
     def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Shortest path length from each state to each goal through the doors."""
-        return shortest_path_lengths(states, goals, WALLS, self._corners, self._corner_dist)
+        return shortest_path_lengths(states, goals, self._walls, self._corners, self._corner_dist)
 
     # ---- rendering ----------------------------------------------------------------------
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
         return render_top_down(np.asarray(state), None if goal is None else np.asarray(goal), size)
 
 
-def move(pos: np.ndarray, delta: np.ndarray) -> np.ndarray:
+def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS) -> np.ndarray:
     """One step with wall sliding: try the full move, else each axis alone, else stay."""
     for d in (delta, np.array([delta[0], 0.0]), np.array([0.0, delta[1]])):
         if not d.any():
             continue
         target = np.clip(pos + d, -BOUND, BOUND)
-        if not segments_block(pos[None], target[None], WALLS, touching=True)[0]:
+        if not segments_block(pos[None], target[None], walls, touching=True)[0]:
             return target
     return pos.copy()
 

@@ -125,7 +125,14 @@ def test_the_dask_run_logs_every_metric_through_the_tracking_server(fleet_runs, 
     assert a.shape == (1,) and 0 <= a[0] < 9
 
 
-def test_a_run_stored_before_collectors_resumes_exactly_as_the_old_code_continued_it(prefect_harness, tmp_path):
+def test_a_run_stored_before_collectors_resumes_exactly_as_the_old_code_continued_it(prefect_harness, tmp_path,
+                                                                                      monkeypatch):
+    # the old code's Four Rooms had gaps where walls meet the arena's edge (gear/FourRooms-v0)
+    import envs
+    from envs.four_rooms import FourRoomsEnv
+
+    envs._load_builtin()
+    monkeypatch.setitem(envs._REGISTRY, "four_rooms", lambda: FourRoomsEnv(edge_gaps=True))
     shutil.copytree(FIXTURE / "runs", tmp_path / "runs")
     state_path = tmp_path / "runs/old-layout/run.json"
     state = json.loads(state_path.read_text())

@@ -114,3 +114,36 @@ def test_render_shows_state_and_goal(env):
 def test_unknown_env_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown env 'mars'.*four_rooms"):
         make_env("mars")
+
+
+
+@pytest.mark.parametrize("start, delta, axis", [
+    ((0.6, -0.05), (0.0, 0.05), 1),    # up the right edge, into the end of the wall y = 0
+    ((0.6, 0.05), (0.0, -0.05), 1),    # and down it
+    ((-0.6, -0.05), (0.0, 0.05), 1),   # the left edge, the wall (-0.6, 0)-(-0.4, 0)
+    ((-0.05, -0.6), (0.05, 0.0), 0),   # the bottom edge, the wall (0, -0.6)-(0, -0.4)
+    ((0.05, 0.6), (-0.05, 0.0), 0),    # the top edge, the wall (0, 0.4)-(0, 0.6)
+    ((0.55, -0.05), (0.05, 0.05), 1),  # diagonally into the corner where wall and edge meet
+])
+def test_a_wall_that_meets_the_arena_edge_has_no_gap_there(env, start, delta, axis):
+    """A move along the edge may not pass the end of a wall that meets it (it used to:
+    (0.6, -0.05) -> N -> (0.6, 0.0) -> N -> (0.6, 0.05)), and the oracle's paths go
+    round through the doors."""
+    pos = np.array(start)
+    for _ in range(3):
+        pos = move(pos, np.array(delta))
+        assert np.sign(pos[axis]) == np.sign(start[axis]), pos  # never on the wall, never past it
+    beyond = np.array(start)
+    beyond[axis] = -beyond[axis]
+    assert env.oracle_distance(np.array(start), beyond) > 0.4  # the straight line is 0.1-0.12
+
+
+def test_v0_keeps_the_old_gap_for_data_stored_then():
+    import gymnasium
+
+    old, new = gymnasium.make("gear/FourRooms-v0").unwrapped, gymnasium.make("gear/FourRooms-v1").unwrapped
+    for env, y_after in ((old, 0.05), (new, -0.05)):
+        env.reset(seed=0, options={"state": np.array([0.6, -0.05])})
+        for _ in range(2):
+            env.step(3)  # N
+        assert env.state == pytest.approx([0.6, y_after])
