@@ -263,6 +263,16 @@ class GoalEnv(gym.Env):
         reward = float(info["is_success"])
         return self._obs(), reward, False, False, info
 
+    def render_goal(self, goal: np.ndarray, size: int = 128) -> np.ndarray:
+        """An RGB uint8 (size, size, 3) image of ``goal`` as a goal: the goal's marks with
+        no robot drawn (the HIT page's first panel). This fallback draws the robot at the
+        goal with the marks over it; envs that can leave the robot out override it."""
+        return self.render_state(goal, goal, size)
+
+    # What the marks in the images are, for the labelling pages' legend: (name, what it
+    # looks like) pairs, e.g. ("Robot", "blue dot").
+    label_legend: tuple[tuple[str, str], ...] = (("Robot", "the robot"), ("Goal", "green marks"))
+
     def render(self):
         return self.render_state(self._get_state(), self._goal)
 

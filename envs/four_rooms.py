@@ -126,6 +126,12 @@ class FourRoomsEnv(GoalEnv):
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
         return render_top_down(np.asarray(state), None if goal is None else np.asarray(goal), size)
 
+    def render_goal(self, goal: np.ndarray, size: int = 128) -> np.ndarray:
+        """The maze with the goal's green ring and no robot."""
+        return render_top_down(None, np.asarray(goal), size)
+
+    label_legend = (("Robot", "blue dot"), ("Goal", "green ring"))
+
 
 def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS) -> np.ndarray:
     """One step with wall sliding: try the full move, else each axis alone, else stay."""
@@ -138,21 +144,41 @@ def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS)
     return pos.copy()
 
 
+def _marks(size: int) -> tuple[int, int, int]:
+    """(robot radius, goal ring radius, line thickness) in pixels for an image of ``size``."""
+    thick = max(1, size // 64)
+    robot = max(3, size // 22)
+    return robot, robot + 2 + thick, thick
+
+
+def _margin(size: int) -> int:
+    """Pixels between the image's edge and the arena's: a robot or a goal ring on the
+    arena's edge is drawn whole inside the image."""
+    _, ring, thick = _marks(size)
+    return ring + thick + 1
+
+
 def _to_px(xy: np.ndarray, size: int) -> tuple[int, int]:
-    u = (xy[0] + BOUND) / (2 * BOUND) * (size - 1)
-    v = (BOUND - xy[1]) / (2 * BOUND) * (size - 1)
+    m = _margin(size)
+    span = size - 1 - 2 * m
+    u = m + (xy[0] + BOUND) / (2 * BOUND) * span
+    v = m + (BOUND - xy[1]) / (2 * BOUND) * span
     return int(round(u)), int(round(v))
 
 
-def render_top_down(state: np.ndarray, goal: np.ndarray | None, size: int = 128) -> np.ndarray:
-    """White floor, black walls, the robot as a blue disc and the goal as a green ring."""
-    img = np.full((size, size, 3), 245, dtype=np.uint8)
-    thick = max(1, size // 64)
+def render_top_down(state: np.ndarray | None, goal: np.ndarray | None, size: int = 128) -> np.ndarray:
+    """White floor, black walls, the robot (``state``; None draws none) as a blue dot and
+    the goal as a green ring. The arena sits inside a grey margin wide enough that a
+    robot or goal on its edge is drawn whole."""
+    img = np.full((size, size, 3), 200, dtype=np.uint8)
+    robot, ring, thick = _marks(size)
+    corner_lo, corner_hi = _to_px(np.array([-BOUND, BOUND]), size), _to_px(np.array([BOUND, -BOUND]), size)
+    cv2.rectangle(img, corner_lo, corner_hi, (245, 245, 245), -1)
     for x0, y0, x1, y1 in WALLS:
         cv2.line(img, _to_px(np.array([x0, y0]), size), _to_px(np.array([x1, y1]), size), (20, 20, 20), thick + 1)
-    cv2.rectangle(img, (0, 0), (size - 1, size - 1), (20, 20, 20), thick + 1)
-    radius = max(2, size // 28)
+    cv2.rectangle(img, corner_lo, corner_hi, (20, 20, 20), thick + 1)
     if goal is not None:
-        cv2.circle(img, _to_px(goal, size), radius + 2, (30, 170, 30), thick + 1, lineType=cv2.LINE_AA)
-    cv2.circle(img, _to_px(state, size), radius, (40, 60, 220), -1, lineType=cv2.LINE_AA)
+        cv2.circle(img, _to_px(goal, size), ring, (30, 170, 30), thick + 1, lineType=cv2.LINE_AA)
+    if state is not None:
+        cv2.circle(img, _to_px(state, size), robot, (40, 60, 220), -1, lineType=cv2.LINE_AA)
     return img

@@ -366,3 +366,7 @@ class KitchenEnv(GoalEnv):
         self._poser.pose(state[:3])
         mujoco.mj_kinematics(m, d)
         return self._renderer.render(d, "view", size, size)
+
+    # the goal image is the base class's: the arm posed at the goal, the ghosts over it
+    label_legend = (("Robot", "the arm's finger tips and the microwave door"),
+                    ("Goal", "green slab: the door's goal angle; green sphere: where the finger tips should be"))

@@ -58,6 +58,7 @@ SWEEP_STEP = 0.02
 CONTACT_TOLERANCE = 1e-3
 GRID_RESOLUTION = 0.05
 ORACLE_SLACK = 0.01
+OFFSTAGE_XY = (40.0, 40.0)  # where the robot stands for an image without it (outside every view)
 MARKER_Z = 0.705  # top face of the two markers
 MARKER_OFFSET = 0.1  # red marker this far ahead of the centre, blue this far behind
 RHO0_NOISE = 0.05
@@ -250,10 +251,13 @@ class LocobotEnv(GoalEnv):
         return self._renderer
 
     def render_camera(self, state: np.ndarray, goal: np.ndarray | None, camera: str,
-                      width: int, height: int) -> np.ndarray:
-        """The scene at ``state`` (goal as a translucent green ghost) from ``camera``."""
+                      width: int, height: int, show_robot: bool = True) -> np.ndarray:
+        """The scene at ``state`` (goal as a translucent green ghost) from ``camera``;
+        ``show_robot=False`` moves the robot out of every camera's view for the image."""
         saved = self._state.copy()
         self._set_state(np.asarray(state, dtype=np.float64))
+        if not show_robot:
+            self.data.qpos[:2] = OFFSTAGE_XY
         if goal is None:
             self.data.mocap_pos[self._ghost] = [0.0, 0.0, -5.0]
         else:
@@ -267,3 +271,10 @@ class LocobotEnv(GoalEnv):
 
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
         return self.render_camera(state, goal, "top", size, size)
+
+    def render_goal(self, goal: np.ndarray, size: int = 128) -> np.ndarray:
+        """The room with the goal's green ghost and no robot."""
+        return self.render_camera(goal, goal, "top", size, size, show_robot=False)
+
+    label_legend = (("Robot", "grey disc with a red and a blue marker"),
+                    ("Goal", "green disc; its dark bar points where the robot should face"))

@@ -61,6 +61,8 @@ SUCCESS_RADIUS = 0.05
 MAX_WALL_PENETRATION = 0.005
 RHO0_NOISE = 0.01
 HAND_Z = 0.0
+OFFSTAGE_XY = (5.0, 5.0)  # where finger and puck go for an image without them (outside the view)
+OFFSTAGE_Z = -1.0
 
 ACTION_NAMES = ("noop", "E", "NE", "N", "NW", "W", "SW", "S", "SE")
 ACTION_DELTAS = np.array(
@@ -212,10 +214,15 @@ class PusherEnv(GoalEnv):
         return teleop_actions(self, direction, max_steps=self.spec_.eval_horizon)
 
     # ---- rendering ----------------------------------------------------------------------
-    def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128) -> np.ndarray:
-        """Top-down view; the goal's puck and hand as translucent green discs."""
+    def render_state(self, state: np.ndarray, goal: np.ndarray | None = None, size: int = 128,
+                     show_robot: bool = True) -> np.ndarray:
+        """Top-down view; the goal's puck and hand as translucent green discs.
+        ``show_robot=False`` leaves the finger and the puck out of the image."""
         saved = self._get_state()
         self._set_state(np.asarray(state, dtype=np.float64))
+        if not show_robot:
+            self.data.mocap_pos[self._hand] = [0.0, 0.0, OFFSTAGE_Z]
+            self.data.qpos[self._puck_qpos] = OFFSTAGE_XY
         if goal is None:
             self.data.mocap_pos[self._ghost_puck] = [0.0, 0.0, -1.0]
             self.data.mocap_pos[self._ghost_hand] = [0.0, 0.0, -1.0]
@@ -228,3 +235,10 @@ class PusherEnv(GoalEnv):
         img = self._renderer.render(self.data, "top", size, size)
         self._set_state(saved)
         return img
+
+    def render_goal(self, goal: np.ndarray, size: int = 128) -> np.ndarray:
+        """The table with the goal's green discs (puck and finger) and no finger or puck."""
+        return self.render_state(goal, goal, size, show_robot=False)
+
+    label_legend = (("Robot", "blue finger pushing the red puck"),
+                    ("Goal", "green discs: where the puck (larger) and the finger (smaller) should be"))

@@ -4,7 +4,8 @@ A worker reads a HIT the way a browser would: it parses the HIT's HTML question 
 question ids and image URLs, "looks" at each image, and submits QuestionFormAnswers XML
 through the server's worker-side API. Looking at an image is the one side channel: the
 image key sits in the URL's path (``.../runs/<run>/images/<hash>.png``) and the store
-keeps beside each PNG the state it shows (see infra.label_images), so a careful worker
+keeps beside each PNG the states it shows (see infra.label_images: a question's one
+composed image, goal | left | right, keeps the three by panel), so a careful worker
 sees exactly the states a person would see, with no access to the HIT's answer key.
 
 Kinds of worker (``WorkerProfile.kind``):
@@ -67,8 +68,10 @@ def image_key_from_url(url: str) -> str:
 
 
 class StoreEyes:
-    """What a worker sees in an image: the state recorded beside it in the image store.
-    With ``fetch=True`` the image itself is downloaded as well (checks the URL works)."""
+    """What a worker sees in an image: the states recorded beside it in the image store,
+    by panel (``{"goal": ..., "left": ..., "right": ...}`` for a composed comparison,
+    ``{"state": ...}`` for a single image). With ``fetch=True`` the image itself is
+    downloaded as well (checks the URL works)."""
 
     def __init__(self, store, fetch: bool = False) -> None:
         self.store = store
@@ -76,7 +79,7 @@ class StoreEyes:
         self.fetched = 0
         self._seen: dict[str, np.ndarray] = {}
 
-    def __call__(self, url: str) -> np.ndarray:
+    def __call__(self, url: str) -> dict[str, np.ndarray]:
         if self.fetch:
             with urllib.request.urlopen(url, timeout=10) as resp:  # noqa: S310 - local test URLs
                 if not resp.read(8).startswith(b"\x89PNG"):
@@ -84,12 +87,14 @@ class StoreEyes:
             self.fetched += 1
         key = image_key_from_url(url)
         if key not in self._seen:  # keys are content hashes: what they show never changes
-            self._seen[key] = np.asarray(read_sidecar(self.store, key)["state"], dtype=np.float64)
+            side = read_sidecar(self.store, key)
+            panels = side.get("panels") or ["state"]
+            self._seen[key] = {p: np.asarray(side[p], dtype=np.float64) for p in panels}
         return self._seen[key]
 
 
 class SimulatedWorker:
-    def __init__(self, worker_id: str, profile: WorkerProfile, env, eyes: Callable[[str], np.ndarray],
+    def __init__(self, worker_id: str, profile: WorkerProfile, env, eyes: Callable[[str], dict[str, np.ndarray]],
                  rng: np.random.Generator) -> None:
         self.worker_id = worker_id
         self.profile = profile
@@ -115,7 +120,8 @@ class SimulatedWorker:
         return fields
 
     def _judge(self, q: QuestionView, error: float) -> str:
-        goal, left, right = self.eyes(q.goal_url), self.eyes(q.left_url), self.eyes(q.right_url)
+        seen = self.eyes(q.image_url)
+        goal, left, right = seen["goal"], seen["left"], seen["right"]
         d = self.env.oracle_distance(np.stack([left, right]), np.stack([goal, goal]))
         if abs(d[0] - d[1]) < self.profile.unknown_margin:
             return "unknown"

@@ -7,8 +7,13 @@ answer. Beside each PNG a small JSON sidecar (same name, ``.json``) keeps the st
 goal it shows; labelling pages never read it, simulated workers use it as their "eyes"
 (see gear_testing.simulated_workers).
 
-The same keys serve the MTurk path (an S3 store: workers get presigned URLs, never
-inlined bytes) and the local labelling page (served by infra.label_web).
+A goal image shows the goal as a goal: the env's ``render_goal`` (its marks, no robot);
+a state image shows the robot with the goal's marks. The MTurk HIT links one composed
+image per question (``store_comparison_images``: goal | left | right side by side, one
+URL instead of three, so a HIT's Question stays small whatever the URLs carry); its
+sidecar keeps the three states by panel. The local labelling page (served by
+infra.label_web) shows the three images apart (``store_pair_images``); both serve the
+MTurk path from an S3 store (workers get presigned URLs, never inlined bytes).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from infra.blob_store import BlobStore
 
 IMAGE_SIZE = 128
 _KEY_RE_TAIL = ".png"
+PANELS = ("goal", "left", "right")  # the panels of a composed comparison image, left to right
 
 
 @dataclass(frozen=True)
@@ -71,7 +77,40 @@ def _image_blobs(run_id: str, env, kind: str, state, goal, size: int) -> tuple[s
     key = image_key(run_id, kind, state, goal_arr, size)
     sidecar = json.dumps({"kind": kind, "state": state.tolist(),
                           "goal": None if goal_arr is None else goal_arr.tolist()}).encode()
-    return key, sidecar, encode_png(env.render_state(state, goal_arr, size=size))
+    image = env.render_goal(state, size=size) if kind == "goal" else env.render_state(state, goal_arr, size=size)
+    return key, sidecar, encode_png(image)
+
+
+def panel_gap(size: int) -> int:
+    """White pixels between the panels of a composed image."""
+    return max(2, size // 16)
+
+
+def compose_panels(images: list[np.ndarray], gap: int) -> np.ndarray:
+    """RGB images of one height side by side, ``gap`` white columns between them."""
+    heights = {im.shape[0] for im in images}
+    if len(heights) != 1:
+        raise ValueError(f"panels must share one height, got heights {sorted(heights)}")
+    spacer = np.full((heights.pop(), gap, 3), 255, dtype=np.uint8)
+    parts = [p for im in images for p in (spacer, im)][1:]
+    return np.concatenate(parts, axis=1)
+
+
+def comparison_key(run_id: str, goal, left, right, size: int) -> str:
+    """The store key of a composed comparison image (content-addressed like the others)."""
+    as_f64 = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    return image_key(run_id, "comparison", np.concatenate([as_f64(left), as_f64(right)]), as_f64(goal), size)
+
+
+def _comparison_blobs(run_id: str, env, goal, left, right, size: int) -> tuple[str, bytes, bytes]:
+    """(key, sidecar, PNG) of one composed comparison: goal | left | right."""
+    goal, left, right = (np.asarray(x, dtype=np.float64) for x in (goal, left, right))
+    key = comparison_key(run_id, goal, left, right, size)
+    sidecar = json.dumps({"kind": "comparison", "panels": list(PANELS), "goal": goal.tolist(),
+                          "left": left.tolist(), "right": right.tolist()}).encode()
+    image = compose_panels([env.render_goal(goal, size=size), env.render_state(left, goal, size=size),
+                            env.render_state(right, goal, size=size)], panel_gap(size))
+    return key, sidecar, encode_png(image)
 
 
 def _put_image(store: BlobStore, key: str, sidecar: bytes, png: bytes) -> None:
@@ -107,9 +146,22 @@ def store_images(store: BlobStore, run_id: str, env, specs: list[tuple], size: i
     return keys
 
 
+def store_comparison_images(store: BlobStore, run_id: str, env, triples: list[tuple], size: int = IMAGE_SIZE,
+                            max_workers: int = 8) -> list[str]:
+    """For each (goal, left, right): one composed image, goal | left | right, each panel
+    ``size`` pixels square (see :func:`compose_panels`); rendered here, in order, each
+    distinct one once, written by parallel threads. Returns the keys in order."""
+    keys = [comparison_key(run_id, goal, left, right, size) for goal, left, right in triples]
+    unique = dict(zip(keys, triples))
+    blobs = [_comparison_blobs(run_id, env, *triple, size) for triple in unique.values()]
+    with ThreadPoolExecutor(max_workers=max_workers) as pool:
+        list(pool.map(lambda blob: _put_image(store, *blob), blobs))
+    return keys
+
+
 def store_pair_images(store: BlobStore, run_id: str, env, triples: list[tuple], size: int = IMAGE_SIZE) -> list[PairImages]:
-    """For each (goal, s_i, s_j): the goal (the robot drawn at the goal) and both states
-    (goal marked as a ring), stored with :func:`store_images`."""
+    """For each (goal, s_i, s_j): the goal (``env.render_goal``: its marks, no robot) and
+    both states (the goal's marks drawn too), stored with :func:`store_images`."""
     specs = [spec for goal, s_i, s_j in triples
              for spec in (("goal", goal, None), ("state", s_i, goal), ("state", s_j, goal))]
     flat = store_images(store, run_id, env, specs, size)

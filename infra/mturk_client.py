@@ -5,8 +5,12 @@ only with ``production=True`` and a budget cap):
 
 * ``launch_batch(run, request_id, pairs, rng)`` cuts the pairs into HITs of 8 targets
   plus 4 control questions (clear-cut pairs by the env's oracle, half of them with the
-  closer state on the left), shuffles the questions and the sides, stores the images on
-  S3 and references them by presigned URL, checks the budget, then creates the HITs.
+  closer state on the left), shuffles the questions and the sides, stores one composed
+  image a question (goal | left | right) on S3 and references it by presigned URL,
+  checks the budget, then creates the HITs. A HIT's Question always fits MTurk's
+  65,535 bytes: the batch is planned with as many targets a HIT as fit beside the
+  controls, measured on a presigned URL of the store (a session token of temporary
+  credentials rides in every URL), and the Question is checked again before CreateHIT.
   What each HIT holds (question ids, states, control answers) is written to the run's
   store *before* the HIT is created; a HIT's id is recorded once created, and creation
   uses ``UniqueRequestToken``, so launching the same request again creates nothing twice.
@@ -43,11 +47,11 @@ from decimal import Decimal, InvalidOperation
 import numpy as np
 import pandas as pd
 
-from infra.label_images import store_pair_images
+from infra.label_images import comparison_key, panel_gap, store_comparison_images
 from infra.label_sources import HarvestReport
-from infra.mturk_protocol import (SUBMIT_URLS, ParsedAnswers, QuestionView, Review, ReviewRules,
-                                  build_question_html, clean_text, parse_answers, review_assignment,
-                                  wrap_html_question)
+from infra.mturk_protocol import (QUESTION_XML_LIMIT, SUBMIT_URLS, ParsedAnswers, QuestionView, Review, ReviewRules,
+                                  build_question_html, clean_text, parse_answers, question_xml_bytes,
+                                  review_assignment, wrap_html_question)
 from infra.shards import RunStore
 
 log = logging.getLogger(__name__)
@@ -78,7 +82,8 @@ class MTurkConfig:
     lifetime_s / assignment_duration_s / auto_approval_delay_s: MTurk's timers (seconds).
     use_masters: require the Masters qualification (the paper did).
     qualification_requirements: extra MTurk QualificationRequirement dicts.
-    title / description / keywords: what workers see in the HIT list.
+    title / description / keywords: what workers see in the HIT list; ``{n}`` in the
+        title becomes the HIT's number of questions.
     rules: the acceptance filter (paper: complete, <= 1 wrong, <= 1 don't know on controls).
     on_fail: "reject" a failed assignment, or "approve" it and discard its answers.
     block_after_rejections: block a worker (CreateWorkerBlock) after this many rejected
@@ -104,7 +109,7 @@ class MTurkConfig:
     auto_approval_delay_s: int = 3 * 24 * 3600
     use_masters: bool = True
     qualification_requirements: tuple = ()
-    title: str = "Which robot position is closer to the goal? (12 quick image comparisons)"
+    title: str = "Which robot position is closer to the goal? ({n} quick image comparisons)"
     description: str = "Look at a goal and two robot positions in a maze; pick the one that would reach the goal sooner."
     keywords: str = "image, comparison, robot, quick"
     rules: ReviewRules = field(default_factory=ReviewRules)
@@ -299,9 +304,41 @@ class MTurkRequester:
             raise BudgetExceeded(f"{n_hits} HITs cost ${need:.2f} but the MTurk account ({self.config.marketplace}) "
                                  f"holds ${balance:.2f}")
 
+    # ---- the HIT's size ----
+    def _page_options(self) -> dict:
+        return {"submit_url": SUBMIT_URLS[self.config.marketplace], "panel_px": self.config.image_size,
+                "gap_px": panel_gap(self.config.image_size),
+                "legend": getattr(self.env, "label_legend", None) or (("Robot", "the robot"), ("Goal", "the goal"))}
+
+    def questions_that_fit(self, run: RunStore) -> int:
+        """How many questions a HIT can hold with this store's image URLs: the configured
+        ``questions_per_hit``, or fewer when each presigned URL is long (temporary
+        credentials put their session token in every URL). Measured on a URL of the real
+        length (same store, same key length, same expiry), with 2% of the limit to spare.
+        Raises ValueError when not even one target beside the controls fits."""
+        cfg = self.config
+        probe = self.image_store.presigned_url(comparison_key(run.run_id, [0.0], [0.0], [0.0], cfg.image_size),
+                                               expires_s=cfg.url_expiry_s)
+        room = int(QUESTION_XML_LIMIT * 0.98)
+        size = lambda n: question_xml_bytes(n, probe, cfg.title, **self._page_options())  # noqa: E731
+        n = cfg.questions_per_hit
+        while n > cfg.controls_per_hit and size(n) > room:
+            n -= 1
+        if n <= cfg.controls_per_hit:
+            raise ValueError(
+                f"a presigned image URL of this store is {len(probe)} characters, so a HIT with "
+                f"{cfg.controls_per_hit} control questions and one target would pass MTurk's {QUESTION_XML_LIMIT}-byte "
+                "Question limit: use credentials with a shorter session token (or long-term keys) for the image "
+                "store, or lower controls_per_hit")
+        if n < cfg.questions_per_hit:
+            log.warning("presigned image URLs are %d characters long (a session token in each): HITs hold %d "
+                        "questions (%d targets) instead of %d, so the Question stays under %d bytes",
+                        len(probe), n, n - cfg.controls_per_hit, cfg.questions_per_hit, QUESTION_XML_LIMIT)
+        return n
+
     def _plan_batch(self, run: RunStore, request_id: str, pairs: pd.DataFrame, rng: np.random.Generator) -> dict:
         cfg = self.config
-        n_t = cfg.targets_per_hit
+        n_t = self.questions_that_fit(run) - cfg.controls_per_hit
         pool = np.concatenate([np.stack(pairs[c].map(np.asarray).to_list()) for c in ("s_i", "s_j", "goal")]) \
             if len(pairs) else np.zeros((0, self.env.spec_.state_dim))
         hits = []
@@ -325,15 +362,16 @@ class MTurkRequester:
     def _create_hit(self, run: RunStore, hit: dict) -> dict:
         cfg = self.config
         url = lambda key: self.image_store.presigned_url(key, expires_s=cfg.url_expiry_s)  # noqa: E731
-        images = store_pair_images(self.image_store, run.run_id, self.env,
-                                   [(q["goal"], q["left_state"], q["right_state"]) for q in hit["questions"]],
-                                   cfg.image_size)
-        views = [QuestionView(q["qid"], url(im.goal), url(im.s_i), url(im.s_j))
-                 for q, im in zip(hit["questions"], images)]
-        question = wrap_html_question(build_question_html(views, cfg.title, submit_url=SUBMIT_URLS[cfg.marketplace]))
+        images = store_comparison_images(self.image_store, run.run_id, self.env,
+                                         [(q["goal"], q["left_state"], q["right_state"]) for q in hit["questions"]],
+                                         cfg.image_size)
+        views = [QuestionView(q["qid"], url(key)) for q, key in zip(hit["questions"], images)]
+        title = cfg.title.replace("{n}", str(len(views)))
+        # checked here, before CreateHIT: a Question over MTurk's limit raises ValueError
+        question = wrap_html_question(build_question_html(views, title, **self._page_options()))
         params = dict(MaxAssignments=cfg.assignments_per_hit, AutoApprovalDelayInSeconds=cfg.auto_approval_delay_s,
                       LifetimeInSeconds=cfg.lifetime_s, AssignmentDurationInSeconds=cfg.assignment_duration_s,
-                      Reward=cfg.reward, Title=cfg.title, Keywords=cfg.keywords, Description=cfg.description,
+                      Reward=cfg.reward, Title=title, Keywords=cfg.keywords, Description=cfg.description,
                       Question=question, RequesterAnnotation=hit["hit_key"], UniqueRequestToken=hit["hit_key"],
                       QualificationRequirements=cfg.qualifications())
         try:

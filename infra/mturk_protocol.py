@@ -1,11 +1,16 @@
 """What goes over the wire to MTurk and back, as pure functions (no network, no storage).
 
 * ``build_question_html`` / ``wrap_html_question``: the HIT a worker sees, a complete
-  HTML document (doctype, head, body) with one question per comparison (goal image, a
-  left and a right state image, radio buttons left / right / don't know), a hidden
-  ``assignmentId`` field and a form posting to MTurk's ``externalSubmit``; every value
-  put into the page is HTML-escaped, and the page is wrapped in an ``HTMLQuestion``
-  XML document whose size is checked against MTurk's 65,535-byte limit.
+  HTML document (doctype, head, body) with one question per comparison (one composed
+  image: goal | left | right, captioned; radio buttons left / right / don't know, all
+  required), a progress count ("7 of 12 answered", live), a legend of the marks, two
+  questions a row on a wide screen, keyboard answers (left / right arrow, space for
+  "don't know", on the focused question; focus then moves to the next unanswered one),
+  a hidden ``assignmentId`` field and a form posting to MTurk's ``externalSubmit``;
+  every value put into the page is HTML-escaped, and the page is wrapped in an
+  ``HTMLQuestion`` XML document whose size is checked against MTurk's 65,535-byte limit.
+  ``question_xml_bytes`` measures a HIT of n questions with given URLs, so a batch can
+  be cut into HITs that fit before any is created.
 * ``parse_question_html``: the inverse, used by simulated workers to find question ids
   and image URLs in a HIT.
 * ``parse_answers``: QuestionFormAnswers XML from an assignment into answers, parsed by
@@ -47,92 +52,181 @@ _CONTROL_CHARS = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 
 @dataclass(frozen=True)
 class QuestionView:
-    """One comparison as a worker sees it: an opaque id and three image URLs."""
+    """One comparison as a worker sees it: an opaque id and the URL of its composed image
+    (goal | left | right side by side)."""
 
     qid: str
-    goal_url: str
-    left_url: str
-    right_url: str
+    image_url: str
 
+
+DEFAULT_LEGEND = (("Robot", "blue dot"), ("Goal", "green ring"))
 
 # ---- the HIT page ---------------------------------------------------------------------
+# Braces are doubled for str.format. The script keeps to what every browser MTurk
+# supports (no modules); it is progressive: without it the form still works, with
+# native "required" checks.
 _PAGE = """<!DOCTYPE html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{title}</title>
 <style>
-body {{ font-family: sans-serif; max-width: 900px; margin: auto; }}
-fieldset.q {{ margin: 12px 0; border: 1px solid #bbb; }}
-fieldset.q img {{ width: 160px; height: 160px; image-rendering: pixelated; }}
-.row {{ display: flex; gap: 16px; align-items: flex-end; }}
-.row figure {{ margin: 0; text-align: center; }}
+body {{ font-family: system-ui, sans-serif; margin: 0 auto; max-width: 1240px; padding: 0 12px; color: #222; }}
+h1 {{ font-size: 20px; margin: 10px 0 4px; }}
+.intro {{ margin: 0 0 6px; font-size: 14px; }}
+#bar {{ position: sticky; top: 0; z-index: 2; background: #fff; border-bottom: 1px solid #ccc; padding: 6px 0;
+  display: flex; gap: 24px; align-items: center; font-size: 14px; flex-wrap: wrap; }}
+#progress {{ font-weight: bold; }}
+#bar .keys kbd {{ border: 1px solid #999; border-radius: 3px; padding: 0 4px; background: #f4f4f4; }}
+.legend b {{ margin-left: 8px; }}
+.grid {{ display: grid; grid-template-columns: repeat(auto-fill, minmax(540px, 1fr)); gap: 10px; margin: 10px 0; }}
+fieldset.q {{ margin: 0; border: 2px solid #ccc; border-radius: 6px; padding: 4px 10px 8px; min-width: 0; }}
+fieldset.q:focus {{ outline: 3px solid #2a6bd1; outline-offset: 1px; }}
+fieldset.q.done {{ border-color: #59a85c; background: #f3faf3; }}
+fieldset.q.missing {{ border-color: #d33; background: #fff3f3; }}
+legend {{ font-size: 14px; padding: 0 4px; }}
+fieldset.q img {{ display: block; width: 100%; height: auto; }}
+.caps {{ display: grid; grid-template-columns: {columns}; font-size: 13px; text-align: center; margin: 2px 0 6px; }}
+.caps .g {{ color: #1e8c1e; font-weight: bold; }}
+.opts {{ display: grid; grid-template-columns: {columns}; }}
+.opts label {{ border: 1px solid #aaa; border-radius: 4px; padding: 6px 2px; text-align: center; cursor: pointer;
+  font-size: 14px; }}
+.opts .l {{ grid-column: 3; grid-row: 1; }} .opts .r {{ grid-column: 5; grid-row: 1; }}
+.opts .u {{ grid-column: 1; grid-row: 1; }}
+.opts label:has(input:checked) {{ background: #2a6bd1; color: #fff; border-color: #2a6bd1; }}
+.foot {{ display: flex; gap: 16px; align-items: flex-end; margin-bottom: 24px; }}
+#submitButton {{ font-size: 16px; padding: 8px 28px; }}
 </style>
 </head>
 <body>
 <h1>{title}</h1>
-<p>{instructions}</p>
+<p class="intro">{instructions}</p>
+<div id="bar"><span id="progress"><span id="answered">0</span> of {count} answered</span>
+<span class="legend">{legend}</span>
+<span class="keys">Keys on the highlighted question: <kbd>&larr;</kbd> left, <kbd>&rarr;</kbd> right,
+<kbd>space</kbd> don't know</span></div>
 <form id="mturk_form" name="mturk_form" method="post" action="{submit_url}">
 <input type="hidden" id="assignmentId" name="assignmentId" value="">
+<div class="grid">
 {questions}
-<p><label for="comment">Comments (optional)</label><br>
+</div>
+<div class="foot"><p><label for="comment">Comments (optional)</label><br>
 <textarea id="comment" name="comment" rows="2" cols="60" maxlength="{max_text}"></textarea></p>
-<p><input type="submit" id="submitButton" value="Submit"></p>
+<p><input type="submit" id="submitButton" value="Submit"></p></div>
 </form>
 <script>
 (function () {{
   var params = new URLSearchParams(window.location.search);
   var id = params.get("assignmentId") || "";
+  var form = document.getElementById("mturk_form");
   document.getElementById("assignmentId").value = id;
   if (id === "" || id === "ASSIGNMENT_ID_NOT_AVAILABLE") {{
     document.getElementById("submitButton").disabled = true;
   }}
   var sub = params.get("turkSubmitTo");
-  if (sub) {{ document.getElementById("mturk_form").action = sub.replace(/\\/$/, "") + "/mturk/externalSubmit"; }}
+  if (sub) {{ form.action = sub.replace(/\\/$/, "") + "/mturk/externalSubmit"; }}
+  var qs = Array.prototype.slice.call(document.querySelectorAll("fieldset.q"));
+  function answered(q) {{ return !!q.querySelector("input:checked"); }}
+  function update() {{
+    var n = 0;
+    qs.forEach(function (q) {{
+      var done = answered(q);
+      q.classList.toggle("done", done);
+      if (done) {{ q.classList.remove("missing"); n++; }}
+    }});
+    document.getElementById("answered").textContent = n;
+  }}
+  function next(from) {{
+    for (var k = 1; k <= qs.length; k++) {{
+      var q = qs[(from + k) % qs.length];
+      if (!answered(q)) {{ q.focus(); q.scrollIntoView({{block: "center"}}); return; }}
+    }}
+    document.getElementById("submitButton").focus();
+  }}
+  var keys = {{ArrowLeft: "left", ArrowRight: "right", " ": "unknown"}};
+  qs.forEach(function (q, k) {{
+    q.addEventListener("change", update);
+    q.addEventListener("keydown", function (e) {{
+      var value = keys[e.key];
+      if (!value || e.altKey || e.ctrlKey || e.metaKey) {{ return; }}
+      e.preventDefault();
+      q.querySelector("input[value='" + value + "']").checked = true;
+      update();
+      next(k);
+    }});
+  }});
+  form.addEventListener("invalid", function () {{
+    qs.forEach(function (q) {{ if (!answered(q)) {{ q.classList.add("missing"); }} }});
+  }}, true);
+  update();
+  if (qs.length) {{ qs[0].focus({{preventScroll: true}}); }}
 }})();
 </script>
 </body>
 </html>
 """
 
-_QUESTION = """<fieldset class="q" data-qid="{qid}">
-<legend>Question {number}: which robot position is closer to the goal?</legend>
-<div class="row">
-<figure><img data-role="goal" src="{goal}" alt="goal"><figcaption>Goal</figcaption></figure>
-<figure><img data-role="left" src="{left}" alt="left state"><figcaption>Left</figcaption></figure>
-<figure><img data-role="right" src="{right}" alt="right state"><figcaption>Right</figcaption></figure>
-</div>
-<label><input type="radio" name="{qid}" value="left" required> Left is closer</label>
-<label><input type="radio" name="{qid}" value="right"> Right is closer</label>
-<label><input type="radio" name="{qid}" value="unknown"> I don't know</label>
+_QUESTION = """<fieldset class="q" data-qid="{qid}" tabindex="0">
+<legend>{number}. Which robot position is closer to the goal?</legend>
+<img data-role="comparison" src="{image}" alt="goal, left position, right position" width="{width}" height="{height}">
+<div class="caps"><span class="g">Goal</span><span></span><span>Left</span><span></span><span>Right</span></div>
+<div class="opts"><label class="l"><input type="radio" name="{qid}" value="left" required> Left is closer</label>
+<label class="r"><input type="radio" name="{qid}" value="right" required> Right is closer</label>
+<label class="u"><input type="radio" name="{qid}" value="unknown" required> I don't know</label></div>
 </fieldset>"""
 
 DEFAULT_INSTRUCTIONS = (
-    "Each question shows a goal position of a robot and two other positions of the same robot. "
+    "Each question shows a goal (left panel) and two positions of the same robot. "
     "Pick the position from which the robot would reach the goal sooner, walls included. "
     "If you cannot tell, choose \"I don't know\". Some questions have known answers and are used to check quality."
 )
 
 
+def _legend_html(legend, esc) -> str:
+    return " ".join(f"<b>{esc(name)}:</b> {esc(text)}" for name, text in legend)
+
+
 def build_question_html(questions: list[QuestionView], title: str, instructions: str = DEFAULT_INSTRUCTIONS,
-                        submit_url: str = SUBMIT_URLS["sandbox"]) -> str:
-    """The HIT page: a complete HTML document; every inserted value is escaped."""
+                        submit_url: str = SUBMIT_URLS["sandbox"], legend=DEFAULT_LEGEND,
+                        panel_px: int = 128, gap_px: int = 8) -> str:
+    """The HIT page: a complete HTML document; every inserted value is escaped. ``{n}``
+    in ``title`` becomes the number of questions. ``legend``: (name, what it looks like)
+    pairs (the env's ``label_legend``); ``panel_px`` / ``gap_px``: the composed image's
+    panel width and the gap between panels, so the captions sit under their panels."""
     esc = lambda s: html.escape(str(s), quote=True)  # noqa: E731
+    if panel_px < 1 or gap_px < 0:
+        raise ValueError(f"panel_px must be >= 1 and gap_px >= 0, got {panel_px}, {gap_px}")
+    title = str(title).replace("{n}", str(len(questions)))
+    width, height = 3 * panel_px + 2 * gap_px, panel_px
     blocks = []
     for n, q in enumerate(questions, start=1):
         if not _QID_RE.match(q.qid):
             raise ValueError(f"question id {q.qid!r} is not accepted; use 'q' and two digits, e.g. 'q03'")
-        blocks.append(_QUESTION.format(qid=esc(q.qid), number=n, goal=esc(q.goal_url), left=esc(q.left_url),
-                                       right=esc(q.right_url)))
+        blocks.append(_QUESTION.format(qid=esc(q.qid), number=n, image=esc(q.image_url), width=width, height=height))
+    columns = f"{panel_px}fr {gap_px}fr {panel_px}fr {gap_px}fr {panel_px}fr"
     return _PAGE.format(title=esc(title), instructions=esc(instructions), submit_url=esc(submit_url),
-                        questions="\n".join(blocks), max_text=MAX_FREE_TEXT_CHARS)
+                        questions="\n".join(blocks), max_text=MAX_FREE_TEXT_CHARS, count=len(questions),
+                        legend=_legend_html(legend, esc), columns=columns)
+
+
+def question_xml_bytes(n_questions: int, image_url: str, title: str, **page_options) -> int:
+    """Bytes of the Question XML of a HIT with ``n_questions`` questions, each linking
+    ``image_url`` (a URL as long as the real ones: presigned URLs of one store differ in
+    their key's hash and signature, not in length)."""
+    views = [QuestionView(f"q{k:02d}", image_url) for k in range(n_questions)]
+    return len(_html_question_document(build_question_html(views, title, **page_options)).encode("utf-8"))
+
+
+def _html_question_document(page: str, frame_height: int = 0) -> str:
+    cdata = page.replace("]]>", "]]]]><![CDATA[>")
+    return (f'<HTMLQuestion xmlns="{HTML_QUESTION_NS}"><HTMLContent><![CDATA[\n{cdata}\n]]></HTMLContent>'
+            f"<FrameHeight>{int(frame_height)}</FrameHeight></HTMLQuestion>")
 
 
 def wrap_html_question(page: str, frame_height: int = 0) -> str:
     """An HTMLQuestion XML document around ``page``; refuses documents over MTurk's limit."""
-    cdata = page.replace("]]>", "]]]]><![CDATA[>")
-    doc = (f'<HTMLQuestion xmlns="{HTML_QUESTION_NS}"><HTMLContent><![CDATA[\n{cdata}\n]]></HTMLContent>'
-           f"<FrameHeight>{int(frame_height)}</FrameHeight></HTMLQuestion>")
+    doc = _html_question_document(page, frame_height)
     size = len(doc.encode("utf-8"))
     if size > QUESTION_XML_LIMIT:
         raise ValueError(f"the HIT's Question XML is {size} bytes; MTurk accepts at most {QUESTION_XML_LIMIT}: "
@@ -150,8 +244,8 @@ class _QuestionPageParser(HTMLParser):
         a = dict(attrs)
         if tag == "fieldset" and "data-qid" in a:
             self.questions.append({"qid": a["data-qid"]})
-        elif tag == "img" and self.questions and a.get("data-role") in ("goal", "left", "right"):
-            self.questions[-1][a["data-role"]] = a.get("src", "")
+        elif tag == "img" and self.questions and a.get("data-role") == "comparison":
+            self.questions[-1]["image"] = a.get("src", "")
         elif tag in ("input", "textarea") and a.get("name"):
             self.form_fields.append(a["name"])
 
@@ -169,7 +263,7 @@ def parse_question_html(question_xml: str) -> list[QuestionView]:
     content = next((el.text or "" for el in root.iter() if _local(el.tag) == "HTMLContent"), "")
     parser = _QuestionPageParser()
     parser.feed(content)
-    return [QuestionView(q["qid"], q.get("goal", ""), q.get("left", ""), q.get("right", "")) for q in parser.questions]
+    return [QuestionView(q["qid"], q.get("image", "")) for q in parser.questions]
 
 
 def answers_xml(fields: dict[str, str]) -> str:

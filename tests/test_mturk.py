@@ -104,8 +104,9 @@ def test_hit_question_is_a_small_html_document_with_presigned_images(s3_endpoint
         assert hit["QualificationRequirements"][0]["QualificationTypeId"] == MASTERS_QUALIFICATION["sandbox"]
         views = parse_question_html(q)
         assert [v.qid for v in views] == [f"q{k:02d}" for k in range(len(views))]
-        for v in views:  # presigned GET URLs of the moto bucket
-            assert v.goal_url.startswith(s3_endpoint) and "Signature=" in v.goal_url
+        for v in views:  # one presigned GET URL of the moto bucket a question
+            assert v.image_url.startswith(s3_endpoint) and "Signature=" in v.image_url
+        assert q.count("<img ") == len(views) and hit["Title"].endswith(f"({len(views)} quick image comparisons)")
     batch = requester._read_json_dir(run, "batches")[0]
     for hit in batch["hits"]:
         controls = [q for q in hit["questions"] if q["kind"] == "control"]

@@ -297,8 +297,8 @@ def test_parse_answers_never_raises_on_mutated_input():
 
 def test_question_page_escapes_everything_it_embeds():
     evil = 'x" onload="alert(1)'
-    views = [QuestionView(f"q{k:02d}", f"https://h/{evil}/g.png", f"https://h/l.png?a=1&b={evil}",
-                          "https://h/r.png]]>") for k in range(12)]
+    urls = (f"https://h/{evil}/g.png", f"https://h/l.png?a=1&b={evil}", "https://h/r.png]]>")
+    views = [QuestionView(f"q{k:02d}", urls[k % 3]) for k in range(12)]
     page = build_question_html(views, title="<script>alert('t')</script>")
     assert "<script>alert('t')</script>" not in page and "&lt;script&gt;" in page
     assert 'onload="alert(1)' not in page and "&quot; onload=&quot;" in page
@@ -307,7 +307,7 @@ def test_question_page_escapes_everything_it_embeds():
     content = next(el.text for el in root.iter() if el.tag.endswith("HTMLContent"))
     assert content.strip() == page.strip()
     with pytest.raises(ValueError, match="question id 'bad id'"):
-        build_question_html([QuestionView("bad id", "a", "b", "c")], "t")
+        build_question_html([QuestionView("bad id", "a")], "t")
     with pytest.raises(ValueError, match="Question XML is .* at most 65535"):
         wrap_html_question(build_question_html(
-            [QuestionView(f"q{k:02d}", "https://h/" + "a" * 2000, "b", "c") for k in range(40)], "t"))
+            [QuestionView(f"q{k:02d}", "https://h/" + "a" * 2000) for k in range(40)], "t"))
