@@ -4,6 +4,7 @@
     gear run --run-id RUN_ID ...           # resume a run that was stopped
     gear sweep --envs four_rooms locobot --methods gear gcsl --seeds 0 1 --steps 20000
     gear label serve --run-id RUN_ID       # the local labelling page
+    gear labels report --run-id RUN_ID     # annotators and costs of a run's MTurk labels
     gear envs                               # list the environments
 """
 
@@ -108,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("envs", help="list the environments")
 
-    label = sub.add_parser("label", help="labelling tools")
+    label = sub.add_parser("label", aliases=["labels"], help="labelling tools: the local page, the crowd report")
     label_sub = label.add_subparsers(dest="label_command", required=True)
     serve = label_sub.add_parser("serve", help="serve the local labelling page for a run")
     serve.add_argument("--run-id", required=True)
@@ -116,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8765)
     serve.add_argument("--token", default=None, help="access token (default: a random one, printed)")
+    from flows.labels_cli import add_report_parser
+
+    add_report_parser(label_sub)
     return parser
 
 
@@ -208,8 +212,12 @@ def main(argv: list[str] | None = None) -> int:
             from flows.data_cli import cmd_data
 
             return cmd_data(args)
-        if args.command == "label" and args.label_command == "serve":
+        if args.command in ("label", "labels") and args.label_command == "serve":
             return cmd_label_serve(args)
+        if args.command in ("label", "labels") and args.label_command == "report":
+            from flows.labels_cli import cmd_labels_report
+
+            return cmd_labels_report(args)
     except (ValueError, FileExistsError) as exc:
         print(f"gear: error: {exc}", file=sys.stderr)
         return 2

@@ -295,6 +295,9 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
         metrics.update(label_metrics(ctx))
     if c.labeler == "mturk" and "eval_success_rate" in metrics:
         log_bytes(ctx.mlflow, ctx.mlflow_run_id, json.dumps(mturk_hit_ids(ctx), indent=1).encode(), "mturk", "hit_ids.json")
+        from infra.crowd_report import report_to_mlflow  # labels/report.md + labels/workers.csv
+
+        report_to_mlflow(ctx.store, ctx.mlflow, ctx.mlflow_run_id, (metrics["eval_success_rate"], env_steps))
     metrics["env_steps"] = float(env_steps)
     metrics["round"] = float(r)
     return metrics, ahead

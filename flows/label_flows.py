@@ -5,7 +5,8 @@
   rhythm of the training rounds.
 * ``harvest_labels_flow``: bring in whatever answers have arrived (on a schedule, every
   few minutes, in ``prefect.yaml``) and log label and cost statistics to the run's
-  MLflow run. The training flow also harvests once a round; both are idempotent.
+  MLflow run, with the annotator and cost report (``labels/report.md``,
+  ``labels/workers.csv``). The training flow also harvests once a round; both are idempotent.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 from prefect import flow
 
 from flows.gear_flow import load_run_context
+from infra.crowd_report import report_to_mlflow
 from infra.tracking import log_bytes, log_metrics
 from tasks.collect import steps_through_round
 from tasks.labels import comparison_pairs, harvest_metrics, label_metrics, make_label_source, mturk_hit_ids
@@ -55,5 +57,6 @@ def harvest_labels_flow(run_id: str, data_dir: str = "./gear-data", s3_endpoint_
     if ctx.config.labeler == "mturk":
         log_bytes(ctx.mlflow, ctx.mlflow_run_id, json.dumps(mturk_hit_ids(ctx), indent=1).encode(),
                   "mturk", "hit_ids.json")
+        report_to_mlflow(ctx.store, ctx.mlflow, ctx.mlflow_run_id)  # labels/report.md + labels/workers.csv
     return {"new_labels": report.new_labels, "accepted": report.accepted_assignments,
             "rejected": report.rejected_assignments, "spent_usd": report.spent_usd, "notes": report.notes[:20]}

@@ -62,8 +62,13 @@ def test_mturk_labels_flow_into_training_and_no_secret_reaches_mlflow(prefect_ha
     assert client.get_metric_history(run.info.run_id, "proximity_labels")
     hit_ids = json.loads(download_bytes(summary["tracking_uri"], run.info.run_id, "mturk/hit_ids.json"))
     assert set(hit_ids) == set(crowd.backend.hits)
+    report = download_bytes(summary["tracking_uri"], run.info.run_id, "labels/report.md").decode()
+    assert report.startswith("# Crowd labels of run crowd") and "CAREFUL" in report  # a row a worker
+    workers = download_bytes(summary["tracking_uri"], run.info.run_id, "labels/workers.csv").decode()
+    assert workers.startswith("worker_id,assignments,accepted,rejected")
     # no credential in params, tags, metrics' names, artifacts or logs
     assert SECRET not in json.dumps(run.data.params) + json.dumps(run.data.tags)
-    for art in client.list_artifacts(run.info.run_id, "mturk") + client.list_artifacts(run.info.run_id, "checkpoints"):
+    for art in (client.list_artifacts(run.info.run_id, "mturk") + client.list_artifacts(run.info.run_id, "checkpoints")
+                + client.list_artifacts(run.info.run_id, "labels")):
         assert SECRET.encode() not in download_bytes(summary["tracking_uri"], run.info.run_id, art.path)
     assert SECRET not in caplog.text
