@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         res["accepted_assignments"] = int((reviews["decision"] == "accept").sum()) if len(reviews) else 0
         res["rejected_assignments"] = int(reviews["decision"].isin(["reject", "duplicate"]).sum()) if len(reviews) else 0
         res["rejected_spammer_assignments"] = int(
-            (reviews["worker_id"].str.startswith("WSPAMMER") & (reviews["decision"] != "accept")).sum()) \
+            (reviews["worker_id"].str.startswith("ASPAMMER") & (reviews["decision"] != "accept")).sum()) \
             if len(reviews) else 0
         res["hits"] = len(requester.created_hits(run))
         res["crowd"] = mix

@@ -10,8 +10,11 @@ enums) before an operation runs, so a client that works here sends what MTurk ac
 
 State lives in memory: HITs (Assignable / Unassignable / Reviewable, expiry), assignments
 (Accepted -> Submitted -> Approved / Rejected, auto-approval, abandonment past the
-deadline), worker blocks and the account balance (rewards plus MTurk's 20% fee are
-committed when a HIT is created).
+deadline), worker blocks and the account balance: a HIT's rewards plus MTurk's fees are
+committed when it is created, by MTurk's price list, computed here on its own (not by
+the client's code it checks): 20% commission, 40% on a HIT of 10 or more assignments, at
+least $0.01 an assignment, 5% more when the HIT requires the Masters qualification,
+each rounded to the cent half up; a rejected assignment's share comes back.
 
 Simulated workers use the Python worker-side API, which is not an AWS operation:
 ``assignable_hits``, ``accept``, ``submit``, and ``inject_assignment`` for tests that
@@ -35,7 +38,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
-from decimal import Decimal, InvalidOperation
+from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
 from http.server import BaseHTTPRequestHandler
 from typing import Any, Callable
 
@@ -45,7 +48,7 @@ from gear_testing import FAKE_KEY_ID, FAKE_SECRET
 log = logging.getLogger(__name__)
 
 TARGET_PREFIX = "MTurkRequesterServiceV20170117."
-FEE_RATE = Decimal("0.20")
+MASTERS_IDS = ("2F1QJWKUDD8XADTFD2Q0G6UTO95ALH", "2ARFPLSP75KLA8M8DH1HTEQVJT3SY6")  # production, sandbox
 MAX_BODY_BYTES = 2 * 1024 * 1024
 
 
@@ -261,7 +264,7 @@ class MTurkBackend:
         if token and token in self.tokens:
             raise MTurkError(f"The HIT with ID \"{self.tokens[token]}\" already exists for this UniqueRequestToken.",
                              turk_code="AWS.MechanicalTurk.HitAlreadyExists")
-        cost = _reward(params["Reward"]) * params["MaxAssignments"] * (1 + FEE_RATE)
+        cost = _assignment_cost(params) * params["MaxAssignments"]
         if cost > self.balance:
             raise MTurkError(f"This Requester has insufficient funds in their account to complete this transaction.",
                              turk_code="AWS.MechanicalTurk.InsufficientFunds")
@@ -322,7 +325,7 @@ class MTurkBackend:
                              turk_code="AWS.MechanicalTurk.InvalidAssignmentState")
         a.status, a.rejection_time, a.feedback = "Rejected", self.clock(), req["RequesterFeedback"]
         hit = self.hits[a.hit_id]
-        self.balance += _reward(hit.params["Reward"]) * (1 + FEE_RATE)  # a rejected assignment is not paid
+        self.balance += _assignment_cost(hit.params)  # a rejected assignment is not paid
         return {}
 
     def op_UpdateExpirationForHIT(self, req: dict) -> dict:
@@ -441,6 +444,17 @@ def _reward(text: str) -> Decimal:
     if value < Decimal("0.01") or value != value.quantize(Decimal("0.01")):
         raise MTurkError(f"Reward {text!r} must be at least 0.01 dollars, in whole cents")
     return value
+
+
+def _assignment_cost(params: dict) -> Decimal:
+    """Reward plus MTurk's fees for one assignment of a HIT with these parameters."""
+    reward = _reward(params["Reward"])
+    rate = Decimal("0.40") if params["MaxAssignments"] >= 10 else Decimal("0.20")
+    cents = lambda x: x.quantize(Decimal("0.01"), rounding=ROUND_HALF_UP)  # noqa: E731
+    fee = max(Decimal("0.01"), cents(reward * rate))
+    if any(q.get("QualificationTypeId") in MASTERS_IDS for q in params.get("QualificationRequirements") or []):
+        fee += cents(reward * Decimal("0.05"))
+    return reward + fee
 
 
 def _page(items: list, req: dict) -> tuple[list, str | None]:

@@ -144,13 +144,14 @@ class SimulatedWorker:
 def make_workforce(env, eyes, mix: dict[str, int], rng: np.random.Generator,
                    profiles: dict[str, WorkerProfile] | None = None) -> list[SimulatedWorker]:
     """Workers by kind, e.g. ``{"careful": 8, "spammer_left": 1, "quitter": 1}``; each gets
-    its own Generator spawned from ``rng``; ids are ``W<kind>-<n>``."""
+    its own Generator spawned from ``rng``; ids are ``A<KIND><nnn>`` (``ACAREFUL000``),
+    shaped as MTurk's WorkerIds are: "A" then uppercase letters and digits."""
     profiles = profiles or {}
     workers = []
     for kind, count in mix.items():
         profile = profiles.get(kind, WorkerProfile(kind=kind))
         for n in range(count):
-            workers.append(SimulatedWorker(f"W{kind.upper().replace('_', '')}{n:03d}", profile, env, eyes,
+            workers.append(SimulatedWorker(f"A{kind.upper().replace('_', '')}{n:03d}", profile, env, eyes,
                                            np.random.default_rng(rng.integers(2**63))))
     return workers
 

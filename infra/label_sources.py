@@ -4,7 +4,10 @@ A source is handed batches of comparison pairs (``request``) and later asked to 
 in whatever answers have arrived (``harvest``). Neither call ever waits for a person:
 ``request`` queues and returns, ``harvest`` takes what is there. Answers end up as label
 shards in the run's store (see ``infra.shards``), deduplicated by label id, so harvesting
-twice, or after a crash half way, never counts an answer twice.
+twice, or after a crash half way, never counts an answer twice. Either call may raise
+(a crowd platform's outage, throttling, a refused value): ``request`` raises
+``RequestRefused`` when asking again would not help (a budget cap), anything else for
+trouble that may pass; the label tasks catch both, record them and let the run go on.
 
 The pairs frame handed to ``request`` has the columns ``pair_id`` (unique within the
 run), ``s_i``, ``s_j``, ``goal`` (lists of floats, one state each) and ``request_id``.
@@ -24,6 +27,11 @@ import numpy as np
 import pandas as pd
 
 from infra.shards import RunStore
+
+
+class RequestRefused(Exception):
+    """A source refuses a batch for a reason that asking again will not change (MTurk:
+    the budget cap). Nothing was asked; the caller records the refusal and goes on."""
 
 
 @dataclass

@@ -29,8 +29,11 @@ Layout under ``runs/<run_id>/mturk/``::
     done/<hit id>               a HIT fully reviewed and closed
     workers.parquet             per-worker statistics, rewritten by each harvest
 
-Costs are derived from those records: committed = reward x assignments x 1.2 for every
-created HIT (MTurk's 20% fee included), spent = the same for approved assignments.
+Costs are derived from those records by MTurk's price list (``infra.mturk_prices``: 20%
+commission, 40% on HITs of 10 or more assignments, at least $0.01 an assignment, 5% more
+with Masters): committed = the full cost of every created HIT, spent = the cost of every
+approved assignment. The budget cap is checked against the committed cost before the
+batch and again before each CreateHIT.
 Credentials never enter this module's objects: boto3 finds them (environment, profile,
 instance role); the config holds only a profile name.
 """
@@ -40,18 +43,20 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 import uuid
 from dataclasses import asdict, dataclass, field
-from decimal import Decimal, InvalidOperation
+from decimal import Decimal
 
 import numpy as np
 import pandas as pd
 
 from infra.label_images import comparison_key, panel_gap, store_comparison_images
-from infra.label_sources import HarvestReport
+from infra.label_sources import HarvestReport, RequestRefused
 from infra.mturk_protocol import (QUESTION_XML_LIMIT, SUBMIT_URLS, ParsedAnswers, QuestionView, Review, ReviewRules,
                                   build_question_html, clean_text, parse_answers, question_xml_bytes,
-                                  review_assignment, wrap_html_question)
+                                  review_assignment, unreadable_feedback, wrap_html_question)
+from infra.mturk_prices import fee_per_assignment, fee_rule_text, fee_terms, hit_cost, parse_budget, parse_reward
 from infra.shards import RunStore
 
 log = logging.getLogger(__name__)
@@ -59,12 +64,14 @@ log = logging.getLogger(__name__)
 SANDBOX_ENDPOINT = "https://mturk-requester-sandbox.us-east-1.amazonaws.com"
 PRODUCTION_ENDPOINT = "https://mturk-requester.us-east-1.amazonaws.com"
 MASTERS_QUALIFICATION = {"production": "2F1QJWKUDD8XADTFD2Q0G6UTO95ALH", "sandbox": "2ARFPLSP75KLA8M8DH1HTEQVJT3SY6"}
-FEE_RATE = Decimal("0.20")
 PAGE_SIZE = 100  # MaxResults of a listing call: MTurk's largest page
+# MTurk's WorkerId (its API model's CustomerId): "A" then uppercase letters and digits, 64 at most
+WORKER_ID = re.compile(r"A[A-Z0-9]{1,63}")
+ASSIGNMENT_ID = re.compile(r"[A-Z0-9]{1,64}")
 
 
-class BudgetExceeded(ValueError):
-    """A batch would take the run past its budget cap (nothing was created)."""
+class BudgetExceeded(RequestRefused, ValueError):
+    """A batch would take the run past its budget cap or the account's balance."""
 
 
 @dataclass(frozen=True)
@@ -72,11 +79,13 @@ class MTurkConfig:
     """How HITs are built, paid and reviewed.
 
     production: post to the real marketplace (paid); False posts to the sandbox.
-    budget_usd: cap on money committed by this run (rewards + fee); required in production.
+    budget_usd: cap on money committed by this run (rewards + MTurk's fees), a finite
+        number of dollars above 0; required in production. None: no cap (sandbox only).
     endpoint_url: override of the requester endpoint (a local server in tests).
     region: AWS region of the requester API (MTurk lives in us-east-1).
     aws_profile: boto3 profile to take credentials from (None: the default chain).
-    reward: dollars per assignment, with cents, e.g. "0.50".
+    reward: dollars per assignment in whole cents; normalised to two decimals ("0.5" ->
+        "0.50"), as MTurk's Reward takes it.
     questions_per_hit / controls_per_hit: 12 and 4 as in the paper (8 targets a HIT).
     assignments_per_hit: workers that answer each HIT.
     lifetime_s / assignment_duration_s / auto_approval_delay_s: MTurk's timers (seconds).
@@ -85,7 +94,11 @@ class MTurkConfig:
     title / description / keywords: what workers see in the HIT list; ``{n}`` in the
         title becomes the HIT's number of questions.
     rules: the acceptance filter (paper: complete, <= 1 wrong, <= 1 don't know on controls).
-    on_fail: "reject" a failed assignment, or "approve" it and discard its answers.
+    on_fail: "reject" an assignment that fails the quality check, or "approve" it and
+        discard its answers.
+    on_unreadable: what an answer that cannot be read gets (malformed, empty, a DTD,
+        oversized): "approve" it and discard it (the default: the fault may be ours or
+        MTurk's, not the worker's) or "reject" it.
     block_after_rejections: block a worker (CreateWorkerBlock) after this many rejected
         assignments; 0 never blocks.
     control_margin / control_ratio: a control pair is clear-cut when the oracle distances
@@ -114,6 +127,7 @@ class MTurkConfig:
     keywords: str = "image, comparison, robot, quick"
     rules: ReviewRules = field(default_factory=ReviewRules)
     on_fail: str = "reject"
+    on_unreadable: str = "approve"
     block_after_rejections: int = 0
     control_margin: float = 0.3
     control_ratio: float = 0.5
@@ -122,16 +136,11 @@ class MTurkConfig:
     delete_done_hits: bool = False
 
     def __post_init__(self) -> None:
-        try:
-            reward = Decimal(self.reward)
-        except (InvalidOperation, TypeError):
-            raise ValueError(f"reward {self.reward!r} is not accepted: give dollars with cents, e.g. '0.50'") from None
-        if reward < Decimal("0.01") or reward != reward.quantize(Decimal("0.01")):
-            raise ValueError(f"reward {self.reward!r} is not accepted: at least '0.01', in whole cents")
-        if self.production and (self.budget_usd is None or self.budget_usd <= 0):
-            raise ValueError(f"production=True needs a positive budget_usd cap, got {self.budget_usd!r}")
-        if self.budget_usd is not None and self.budget_usd < 0:
-            raise ValueError(f"budget_usd must be >= 0 or None, got {self.budget_usd}")
+        object.__setattr__(self, "reward", parse_reward(self.reward))
+        if self.production and self.budget_usd is None:
+            raise ValueError("production=True needs a positive budget_usd cap, got None")
+        if self.budget_usd is not None:
+            object.__setattr__(self, "budget_usd", float(parse_budget(self.budget_usd)))
         if not 1 <= self.controls_per_hit < self.questions_per_hit <= 100:
             raise ValueError(f"need 1 <= controls_per_hit ({self.controls_per_hit}) < questions_per_hit "
                              f"({self.questions_per_hit}) <= 100")
@@ -146,8 +155,9 @@ class MTurkConfig:
             raise ValueError(f"url_expiry_s {self.url_expiry_s} is not accepted: images must stay reachable at least "
                              f"lifetime_s + assignment_duration_s ({self.lifetime_s + self.assignment_duration_s} s) "
                              "and presigned URLs last at most 604800 s (7 days)")
-        if self.on_fail not in ("reject", "approve"):
-            raise ValueError(f"on_fail {self.on_fail!r} is not accepted; accepted: 'reject', 'approve'")
+        for name in ("on_fail", "on_unreadable"):
+            if getattr(self, name) not in ("reject", "approve"):
+                raise ValueError(f"{name} {getattr(self, name)!r} is not accepted; accepted: 'approve', 'reject'")
         if self.block_after_rejections < 0:
             raise ValueError(f"block_after_rejections must be >= 0, got {self.block_after_rejections}")
         if self.control_margin <= 0 or not 0 < self.control_ratio < 1:
@@ -171,7 +181,12 @@ class MTurkConfig:
 
     @property
     def cost_per_hit(self) -> Decimal:
-        return Decimal(self.reward) * self.assignments_per_hit * (1 + FEE_RATE)
+        """What creating one HIT commits, by MTurk's price list (``infra.mturk_prices``)."""
+        return hit_cost(self.reward, self.assignments_per_hit, self.use_masters)
+
+    @property
+    def fee_per_assignment(self) -> Decimal:
+        return fee_per_assignment(self.reward, self.assignments_per_hit, self.use_masters)
 
     def qualifications(self) -> list[dict]:
         quals = [dict(q) for q in self.qualification_requirements]
@@ -225,10 +240,6 @@ def make_control_pairs(env, pool: np.ndarray, n: int, margin: float, ratio: floa
     return out
 
 
-def _unit(config: MTurkConfig) -> Decimal:
-    return Decimal(config.reward) * (1 + FEE_RATE)
-
-
 class MTurkRequester:
     """Launches and harvests HIT batches for runs; see the module docstring."""
 
@@ -257,19 +268,31 @@ class MTurkRequester:
         return MTurkRequester._read_json_dir(run, "hits")
 
     def read_reviews(self, run: RunStore) -> pd.DataFrame:
-        rows = [r for chunk in self._read_json_dir(run, "reviews") for r in chunk["reviews"]]
+        rows = [{k: _encodable(v) for k, v in r.items()}  # text that cannot be UTF-8 (older records) made safe
+                for chunk in self._read_json_dir(run, "reviews") for r in chunk["reviews"]]
         return pd.DataFrame(rows).drop_duplicates("assignment_id", keep="first") if rows else pd.DataFrame(
             columns=["assignment_id", "hit_id", "worker_id", "decision", "feedback"])
 
+    def _masters(self, record: dict) -> bool:
+        # a HIT record from before "masters" was recorded: the config's choice
+        return bool(record.get("masters", self.config.use_masters))
+
+    def committed(self, run: RunStore) -> Decimal:
+        """Dollars committed by the run's created HITs (rewards + MTurk's fees)."""
+        return sum((hit_cost(h["reward"], h["max_assignments"], self._masters(h)) for h in self.created_hits(run)),
+                   Decimal(0))
+
     def costs(self, run: RunStore) -> dict:
-        """Committed (created HITs) and spent (approved assignments), in dollars."""
-        committed = Decimal(0)
-        for h in self.created_hits(run):
-            committed += Decimal(h["reward"]) * h["max_assignments"] * (1 + FEE_RATE)
+        """Committed (created HITs) and spent (approved assignments), in dollars, both by
+        MTurk's price list (``infra.mturk_prices``)."""
+        hits = {h["hit_id"]: h for h in self.created_hits(run)}
         reviews = self.read_reviews(run)
         approved = reviews[reviews["decision"].isin(["accept", "approve_discard"])] if len(reviews) else reviews
-        spent = sum((Decimal(r) * (1 + FEE_RATE) for r in approved.get("reward", [])), Decimal(0))
-        return {"committed_usd": float(committed), "spent_usd": float(spent)}
+        spent = Decimal(0)
+        for r in approved.to_dict("records"):
+            h = hits.get(r["hit_id"], {"max_assignments": self.config.assignments_per_hit})
+            spent += Decimal(r["reward"]) + fee_per_assignment(r["reward"], h["max_assignments"], self._masters(h))
+        return {"committed_usd": float(self.committed(run)), "spent_usd": float(spent)}
 
     # ---- launch ----
     def launch_batch(self, run: RunStore, request_id: str, pairs: pd.DataFrame, rng: np.random.Generator) -> list[str]:
@@ -281,28 +304,35 @@ class MTurkRequester:
             batch = self._plan_batch(run, request_id, pairs, rng)
         existing = {h["hit_key"]: h for h in self.created_hits(run)}
         missing = [h for h in batch["hits"] if h["hit_key"] not in existing]
-        self._check_budget(run, len(missing))
+        self._check_budget(run, len(missing), balance=True)  # the whole batch, before any HIT is created
         if not run.store.exists(batch_key):
             run.store.put_bytes(batch_key, json.dumps(batch).encode())
         for hit in missing:
+            self._check_budget(run, 1)  # and again before each CreateHIT (another launch may have committed)
             existing[hit["hit_key"]] = self._create_hit(run, hit)
         return [existing[h["hit_key"]]["hit_id"] for h in batch["hits"]]
 
-    def _check_budget(self, run: RunStore, n_hits: int) -> None:
+    def _check_budget(self, run: RunStore, n_hits: int, balance: bool = False) -> None:
+        """Raise BudgetExceeded when ``n_hits`` more HITs would take the committed cost
+        past the budget cap (or, with ``balance``, past the account's balance)."""
         if n_hits == 0:
             return
-        need = self.config.cost_per_hit * n_hits
-        if self.config.budget_usd is not None:
-            committed = Decimal(str(self.costs(run)["committed_usd"]))
-            cap = Decimal(str(self.config.budget_usd))
+        cfg = self.config
+        need = cfg.cost_per_hit * n_hits
+        what = (f"{n_hits} HIT{'s' * (n_hits > 1)} of {cfg.assignments_per_hit} assignment"
+                f"{'s' * (cfg.assignments_per_hit > 1)} cost{'s' * (n_hits == 1)} ${need:.2f} (${cfg.reward} reward + "
+                f"${cfg.fee_per_assignment:.2f} MTurk fee an assignment: "
+                f"{fee_terms(cfg.assignments_per_hit, cfg.use_masters)})")
+        if cfg.budget_usd is not None:
+            committed = self.committed(run)
+            cap = Decimal(str(cfg.budget_usd))
             if committed + need > cap:
-                raise BudgetExceeded(f"{n_hits} HITs cost ${need:.2f} (reward {self.config.reward} x "
-                                     f"{self.config.assignments_per_hit} assignments + 20% fee); with ${committed:.2f} "
-                                     f"committed already that passes the budget cap of ${cap:.2f}")
-        balance = Decimal(self.client.get_account_balance()["AvailableBalance"])
-        if balance < need:
-            raise BudgetExceeded(f"{n_hits} HITs cost ${need:.2f} but the MTurk account ({self.config.marketplace}) "
-                                 f"holds ${balance:.2f}")
+                raise BudgetExceeded(f"{what}; with ${committed:.2f} committed already that passes the budget cap "
+                                     f"of ${cap:.2f} (GEAR_MTURK_BUDGET_USD)")
+        if balance:
+            held = Decimal(self.client.get_account_balance()["AvailableBalance"])
+            if held < need:
+                raise BudgetExceeded(f"{what} but the MTurk account ({cfg.marketplace}) holds ${held:.2f}")
 
     # ---- the HIT's size ----
     def _page_options(self) -> dict:
@@ -382,7 +412,8 @@ class MTurkRequester:
                 raise
             log.info("HIT %s existed already (created before a crash); recorded it", hit_id)
         record = {"hit_key": hit["hit_key"], "hit_id": hit_id, "request_id": hit["request_id"],
-                  "reward": cfg.reward, "max_assignments": cfg.assignments_per_hit}
+                  "reward": cfg.reward, "max_assignments": cfg.assignments_per_hit, "masters": cfg.use_masters,
+                  "cost_usd": f"{cfg.cost_per_hit:.2f}"}
         run.store.put_bytes(self._key(run, "hits", f"{hit['hit_key']}.json"), json.dumps(record).encode())
         log.info("created HIT %s (%d questions) for request %s", hit_id, len(hit["questions"]), hit["request_id"])
         return record
@@ -467,19 +498,34 @@ class MTurkRequester:
         questions = manifest["questions"]
         qids = {q["qid"] for q in questions}
         seen_workers = {(r["hit_id"], r["worker_id"]) for r in known.values()}
-        for a in sorted(assignments, key=lambda a: (a.get("SubmitTime") or 0, a.get("AssignmentId", ""))):
-            aid = a.get("AssignmentId", "")
+        usable = []
+        for a in assignments:
+            if _valid_id(a.get("AssignmentId"), ASSIGNMENT_ID):
+                usable.append(a)
+            else:  # no id to record it under, approve or reject by: noted, left to MTurk's auto-approval
+                report.notes.append(f"HIT {hit_id}: an assignment with the AssignmentId {_shown(a.get('AssignmentId'))} "
+                                    "(not uppercase letters and digits, 64 at most) was skipped")
+        for a in sorted(usable, key=lambda a: (_sort_time(a.get("SubmitTime")), a["AssignmentId"])):
+            aid = a["AssignmentId"]
             if aid in known:
                 continue
-            worker = clean_text(a.get("WorkerId", ""), 64)
+            if not _valid_id(a.get("WorkerId"), WORKER_ID):
+                fresh.append(_skipped_review(a, hit_id, record["reward"], len(questions)))
+                known[aid] = fresh[-1]
+                continue
+            worker = a["WorkerId"]
             parsed = parse_answers(a.get("Answer"), qids)
             review = review_assignment(parsed, questions, self.config.rules)
-            decision = self._decide(review, a, (hit_id, worker) in seen_workers)
+            decision = self._decide(review, a, (hit_id, worker) in seen_workers, parsed.readable)
             seen_workers.add((hit_id, worker))
             if decision == "accept":
                 labels.extend(self._labels(run, manifest, a, parsed))
-            feedback = review.feedback if decision != "duplicate" else (
-                "This HIT was already submitted by you in another assignment; only the first submission counts.")
+            feedback = review.feedback
+            if decision == "duplicate":
+                feedback = ("This HIT was already submitted by you in another assignment; "
+                            "only the first submission counts.")
+            elif not parsed.readable:
+                feedback = unreadable_feedback(parsed.reason or "", paid=decision == "approve_discard")
             fresh.append({
                 "assignment_id": aid, "hit_id": hit_id, "worker_id": worker,
                 "decision": decision, "feedback": feedback, "reason": parsed.reason or "",
@@ -491,7 +537,7 @@ class MTurkRequester:
                 "status_seen": a.get("AssignmentStatus", ""),
             })
             known[aid] = fresh[-1]  # a repeat of this id later in the listing is skipped
-        return hit, assignments
+        return hit, usable
 
     def _settle_hit(self, run: RunStore, hit: dict, assignments: list[dict], known: dict,
                     report: HarvestReport) -> None:
@@ -510,12 +556,16 @@ class MTurkRequester:
                     report.notes.append(f"HIT {hit['HITId']}: DeleteHIT failed ({clean_text(exc, 200)})")
             run.store.put_bytes(self._key(run, "done", hit["HITId"]), b"")
 
-    def _decide(self, review: Review, assignment: dict, duplicate: bool) -> str:
+    def _decide(self, review: Review, assignment: dict, duplicate: bool, readable: bool = True) -> str:
+        """accept | approve_discard | reject | duplicate. An answer that could not be read
+        follows ``on_unreadable`` (default approve and discard); one that was read but
+        fails the quality check follows ``on_fail``; MTurk's own approval stands."""
         if duplicate:
             return "duplicate"
         if review.accept:
             return "accept"
-        if assignment.get("AssignmentStatus") == "Approved" or self.config.on_fail == "approve":
+        rule = self.config.on_fail if readable else self.config.on_unreadable
+        if assignment.get("AssignmentStatus") == "Approved" or rule == "approve":
             return "approve_discard"
         return "reject"
 
@@ -541,6 +591,8 @@ class MTurkRequester:
         from botocore.exceptions import BotoCoreError, ClientError
 
         aid = review["assignment_id"]
+        if review["decision"] == "skipped":  # not ours to settle: MTurk approves it when its delay is up
+            return True
         approve = review["decision"] in ("accept", "approve_discard")
         try:
             if approve:
@@ -567,6 +619,8 @@ class MTurkRequester:
         r = self.read_reviews(run)
         cols = ["worker_id", "assignments", "accepted", "rejected", "answers", "control_answers", "control_correct",
                 "control_accuracy"]
+        if not r.empty:  # skipped assignments (no valid WorkerId, or one stored by an older version) are nobody's
+            r = r[(r["decision"] != "skipped") & r["worker_id"].map(lambda w: _valid_id(w, WORKER_ID))]
         if r.empty:
             return pd.DataFrame(columns=cols)
         g = r.assign(acc=r["decision"].eq("accept"), rej=r["decision"].isin(["reject", "duplicate"])).groupby("worker_id")
@@ -590,11 +644,60 @@ class MTurkRequester:
         if not offenders:
             return
         blocked = {b["WorkerId"] for page in self._pages("list_worker_blocks") for b in page.get("WorkerBlocks", [])}
+        from botocore.exceptions import BotoCoreError, ClientError
+
         for worker in offenders:
             if worker not in blocked:
-                self.client.create_worker_block(
-                    WorkerId=worker, Reason=f"{n} or more of your submissions failed the quality check questions.")
+                try:
+                    self.client.create_worker_block(
+                        WorkerId=worker, Reason=f"{n} or more of your submissions failed the quality check questions.")
+                except (ClientError, BotoCoreError) as exc:
+                    report.notes.append(f"worker {_shown(worker)}: CreateWorkerBlock failed ({clean_text(exc, 200)}); "
+                                        "will retry next harvest")
+                    continue
                 report.notes.append(f"worker {worker} blocked after repeated rejections")
+
+
+def _encodable(value):
+    """``value`` with every string that UTF-8 cannot encode (a lone surrogate) shown escaped."""
+    if isinstance(value, list):
+        return [_encodable(v) for v in value]
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            return _shown(value)
+    return value
+
+
+def _valid_id(value: object, pattern: re.Pattern) -> bool:
+    return isinstance(value, str) and pattern.fullmatch(value) is not None
+
+
+def _shown(value: object) -> str:
+    """A value as safe text for a note or a record: ASCII, quoted, cut to 80 characters."""
+    return clean_text(ascii(value), 80)
+
+
+def _sort_time(value: object) -> float:
+    try:
+        return float(pd.Timestamp(value).timestamp()) if value is not None else 0.0
+    except (TypeError, ValueError):
+        return 0.0
+
+
+def _skipped_review(assignment: dict, hit_id: str, reward: str, n_questions: int) -> dict:
+    """The review record of an assignment whose WorkerId is not an MTurk WorkerId: not
+    read, labelled, approved or rejected (MTurk approves it when its auto-approval delay
+    is up), never counted for a worker."""
+    return {
+        "assignment_id": assignment["AssignmentId"], "hit_id": hit_id, "worker_id": "", "decision": "skipped",
+        "feedback": "", "reason": f"WorkerId {_shown(assignment.get('WorkerId'))} is not an MTurk WorkerId "
+                                  "('A' then uppercase letters and digits, 64 at most); assignment skipped",
+        "problems": [], "comment": "", "answered": 0, "missing": n_questions, "control_correct": 0,
+        "control_wrong": 0, "control_unknown": 0, "control_total": 0, "reward": reward,
+        "status_seen": clean_text(assignment.get("AssignmentStatus", ""), 20),
+    }
 
 
 def _timing_problems(assignment: dict, hit: dict) -> list[str]:
@@ -614,14 +717,12 @@ class MTurkLabelSource:
         self.rng = rng
 
     def request(self, run: RunStore, request_id: str, pairs: pd.DataFrame) -> None:
-        """Launch the batch. Past the budget cap nothing is launched and the run goes on
-        with the labels it has (a warning is logged): labels never stop exploration."""
+        """Launch the batch. Past the budget cap it raises BudgetExceeded (a
+        RequestRefused: nothing launched); any other failure raises as it came. The
+        caller (``tasks.labels.label_request``) records either and the run goes on."""
         if not len(pairs):
             return
-        try:
-            self.requester.launch_batch(run, request_id, pairs, self.rng)
-        except BudgetExceeded as exc:
-            log.warning("request %s not launched: %s", request_id, exc)
+        self.requester.launch_batch(run, request_id, pairs, self.rng)
 
     def harvest(self, run: RunStore) -> HarvestReport:
         return self.requester.harvest(run)
@@ -645,10 +746,13 @@ def make_mturk_source(run_store: RunStore, env, config: MTurkConfig, endpoint_ur
 ENV_VARS = {
     "GEAR_MTURK_ENDPOINT": "requester endpoint URL (default: the sandbox)",
     "GEAR_MTURK_PRODUCTION": "1 to post paid HITs to the real marketplace (needs GEAR_MTURK_BUDGET_USD)",
-    "GEAR_MTURK_BUDGET_USD": "cap on dollars committed by the run (rewards + 20% fee)",
-    "GEAR_MTURK_ASSIGNMENTS": "workers per HIT (default 1)",
-    "GEAR_MTURK_REWARD": "dollars per assignment (default 0.50)",
-    "GEAR_MTURK_MASTERS": "0 to drop the Masters qualification (default 1)",
+    "GEAR_MTURK_BUDGET_USD": f"cap on dollars committed by the run: rewards + {fee_rule_text()}; "
+                             "a finite number above 0, e.g. 6.00",
+    "GEAR_MTURK_ASSIGNMENTS": "workers per HIT, 1 to 1000 (default 1; 10 or more: MTurk's 40% commission)",
+    "GEAR_MTURK_REWARD": "dollars per assignment above 0 in whole cents, sent with two decimals (default 0.50)",
+    "GEAR_MTURK_MASTERS": "0 to drop the Masters qualification and its 5% fee, 1 to keep it (default 1)",
+    "GEAR_MTURK_UNREADABLE": "what an answer that cannot be read gets: approve (paid, answers discarded; "
+                             "the default) or reject",
     "GEAR_MTURK_IMAGE_STORE": "s3://bucket/prefix for the HIT images when the run's store is not on S3",
     "GEAR_MTURK_S3_ENDPOINT": "S3 endpoint URL of that image store (MinIO, moto; default AWS)",
 }
@@ -663,16 +767,43 @@ def mturk_config_from_environment(environ=None) -> MTurkConfig:
     kwargs: dict = {}
     if env.get("GEAR_MTURK_ENDPOINT"):
         kwargs["endpoint_url"] = env["GEAR_MTURK_ENDPOINT"]
-    kwargs["production"] = env.get("GEAR_MTURK_PRODUCTION", "0") == "1"
-    for var, key, cast in (("GEAR_MTURK_BUDGET_USD", "budget_usd", float),
-                           ("GEAR_MTURK_ASSIGNMENTS", "assignments_per_hit", int), ("GEAR_MTURK_REWARD", "reward", str)):
-        if env.get(var):
+    for var, key, cast in (("GEAR_MTURK_BUDGET_USD", "budget_usd", lambda v: float(parse_budget(v))),
+                           ("GEAR_MTURK_ASSIGNMENTS", "assignments_per_hit", _assignments),
+                           ("GEAR_MTURK_REWARD", "reward", parse_reward),
+                           ("GEAR_MTURK_PRODUCTION", "production", _switch),
+                           ("GEAR_MTURK_MASTERS", "use_masters", _switch),
+                           ("GEAR_MTURK_UNREADABLE", "on_unreadable", _unreadable_rule)):
+        if env.get(var, "") != "":
             try:
                 kwargs[key] = cast(env[var])
             except ValueError:
                 raise ValueError(f"{var}={env[var]!r} is not accepted: {ENV_VARS[var]}") from None
-    kwargs["use_masters"] = env.get("GEAR_MTURK_MASTERS", "1") != "0"
-    return MTurkConfig(**kwargs)
+    try:
+        return MTurkConfig(**kwargs)
+    except ValueError as exc:
+        if "production=True needs" in str(exc):
+            raise ValueError(f"GEAR_MTURK_PRODUCTION=1 needs GEAR_MTURK_BUDGET_USD: {ENV_VARS['GEAR_MTURK_BUDGET_USD']} "
+                             "(production=True needs a positive budget_usd cap)") from None
+        raise
+
+
+def _switch(text: str) -> bool:
+    if text.strip() not in ("0", "1"):
+        raise ValueError(text)
+    return text.strip() == "1"
+
+
+def _assignments(text: str) -> int:
+    value = int(text.strip())
+    if not 1 <= value <= 1000:
+        raise ValueError(text)
+    return value
+
+
+def _unreadable_rule(text: str) -> str:
+    if text.strip() not in ("approve", "reject"):
+        raise ValueError(text)
+    return text.strip()
 
 
 def mturk_source_from_environment(run_store: RunStore, env, run_config=None, environ=None) -> MTurkLabelSource:

@@ -399,12 +399,23 @@ class Review:
     control_unknown: int
 
 
+def unreadable_feedback(reason: str, paid: bool) -> str:
+    """What the worker is told when their submission could not be read: approved and paid
+    with its answers unused (``paid``, the default rule: the fault may be ours), or not
+    accepted."""
+    if paid:
+        text = ("Your submission could not be read, which may be our fault or MTurk's: it is approved and paid, "
+                f"but its answers are not used. ({reason})")
+    else:
+        text = f"Your submission could not be read, so it cannot be accepted. ({reason})"
+    return text[:MAX_FEEDBACK_CHARS]
+
+
 def review_assignment(parsed: ParsedAnswers, questions: list[dict], rules: ReviewRules) -> Review:
     """Apply the filter. ``questions`` are the HIT's manifest entries: dicts with ``qid``,
     ``kind`` ("control" or "target") and, for controls, ``expected`` ("left" or "right")."""
     if not parsed.readable:
-        return Review(False, "Your submission could not be read, so it cannot be accepted. "
-                      f"({parsed.reason})"[:MAX_FEEDBACK_CHARS], 0, len(questions), 0, 0, 0)
+        return Review(False, unreadable_feedback(parsed.reason or "", paid=False), 0, len(questions), 0, 0, 0)
     missing = sum(q["qid"] not in parsed.answers for q in questions)
     controls = [q for q in questions if q["kind"] == "control"]
     given = [parsed.answers.get(q["qid"]) for q in controls]

@@ -17,6 +17,7 @@ from gear_testing.s3_server import s3_store
 from gear_testing.simulated_workers import StoreEyes, make_workforce, work_all
 from infra.mturk_client import (MASTERS_QUALIFICATION, SANDBOX_ENDPOINT, BudgetExceeded, MTurkConfig,
                                 MTurkLabelSource, MTurkRequester, make_mturk_source)
+from infra.label_sources import RequestRefused
 from infra.mturk_protocol import QUESTION_XML_LIMIT, parse_question_html, wrap_html_question
 from infra.shards import RunStore, labels_to_arrays, parquet_bytes_to_df
 
@@ -61,7 +62,8 @@ def test_config_defaults_and_validation():
     cfg = MTurkConfig()
     assert cfg.endpoint == SANDBOX_ENDPOINT and cfg.region == "us-east-1" and not cfg.production
     assert (cfg.questions_per_hit, cfg.controls_per_hit, cfg.targets_per_hit, cfg.reward) == (12, 4, 8, "0.50")
-    assert cfg.cost_per_hit == Decimal("0.60")
+    # MTurk's price list: $0.50 + 20% commission ($0.10) + 5% Masters ($0.025, rounded half up to $0.03)
+    assert cfg.cost_per_hit == Decimal("0.63") and cfg.fee_per_assignment == Decimal("0.13")
     assert cfg.qualifications() == [{"QualificationTypeId": MASTERS_QUALIFICATION["sandbox"], "Comparator": "Exists",
                                      "ActionsGuarded": "Accept"}]
     prod = MTurkConfig(production=True, budget_usd=10)
@@ -73,6 +75,10 @@ def test_config_defaults_and_validation():
         MTurkConfig(reward="0.5x")
     with pytest.raises(ValueError, match=r"reward '0\.505'.*whole cents"):
         MTurkConfig(reward="0.505")
+    assert MTurkConfig(reward="0.5").reward == "0.50"  # normalised to what MTurk's Reward takes
+    with pytest.raises(ValueError, match="on_unreadable 'ignore' is not accepted; accepted: 'approve', 'reject'"):
+        MTurkConfig(on_unreadable="ignore")
+    assert MTurkConfig().on_unreadable == "approve"
     with pytest.raises(ValueError, match="lifetime_s must be between 30 and 31536000 seconds, got 29"):
         MTurkConfig(lifetime_s=29)
     with pytest.raises(ValueError, match="assignment_duration_s .* got 31536001"):
@@ -121,20 +127,21 @@ def test_hit_question_is_a_small_html_document_with_presigned_images(s3_endpoint
     # launching the same request again creates nothing twice
     assert requester.launch_batch(run, "req-0", make_pairs(20), np.random.default_rng(5)) == hit_ids
     assert len(mturk.backend.hits) == 3
-    assert requester.costs(run) == {"committed_usd": pytest.approx(3 * 3 * 0.60), "spent_usd": 0.0}
+    assert requester.costs(run) == {"committed_usd": pytest.approx(3 * 3 * 0.63), "spent_usd": 0.0}
 
 
 def test_budget_cap_is_enforced_before_any_hit_is_created(s3_endpoint, mturk):
     store, run, requester = setup(s3_endpoint, mturk, MTurkConfig(assignments_per_hit=3, budget_usd=2.0))
-    with pytest.raises(BudgetExceeded, match=r"2 HITs cost \$3\.60 .* budget cap of \$2\.00"):
+    with pytest.raises(BudgetExceeded, match=r"2 HITs of 3 assignments cost \$3\.78 .* budget cap of \$2\.00"):
         requester.launch_batch(run, "req-0", make_pairs(16), np.random.default_rng(0))
     assert mturk.backend.hits == {} and requester.created_hits(run) == []
-    requester.launch_batch(run, "req-1", make_pairs(8, request_id="req-1"), np.random.default_rng(0))  # $1.80 fits
-    with pytest.raises(BudgetExceeded, match=r"\$1\.80 committed"):
+    requester.launch_batch(run, "req-1", make_pairs(8, request_id="req-1"), np.random.default_rng(0))  # $1.89 fits
+    with pytest.raises(BudgetExceeded, match=r"\$1\.89 committed"):
         requester.launch_batch(run, "req-2", make_pairs(8, request_id="req-2"), np.random.default_rng(0))
     assert len(mturk.backend.hits) == 1
-    # through the LabelSource interface the run goes on: nothing launched, no exception
-    MTurkLabelSource(requester, np.random.default_rng(0)).request(run, "req-3", make_pairs(8, request_id="req-3"))
+    # through the LabelSource interface the refusal is raised as a RequestRefused (label_request records it)
+    with pytest.raises(RequestRefused, match="budget cap"):
+        MTurkLabelSource(requester, np.random.default_rng(0)).request(run, "req-3", make_pairs(8, request_id="req-3"))
     assert len(mturk.backend.hits) == 1
     # the account's balance is checked too
     poor = LocalMTurkServer(MTurkBackend(balance_usd="1.00")).start()
@@ -157,11 +164,11 @@ def _check_round_trip(run, requester, mturk):
         if r["decision"] == "reject":
             assert a.feedback == r["feedback"]
         kind = r["worker_id"]
-        if kind.startswith("WSPAMMERLEFT"):  # 2 of the 4 controls expect "right"
+        if kind.startswith("ASPAMMERLEFT"):  # 2 of the 4 controls expect "right"
             assert r["decision"] == "reject" and r["control_wrong"] == 2 and "check questions" in r["feedback"]
-        if kind.startswith("WQUITTER"):
+        if kind.startswith("AQUITTER"):
             assert r["decision"] == "reject" and r["missing"] == 6 and "unanswered" in r["feedback"]
-        if kind.startswith("WCAREFUL"):
+        if kind.startswith("ACAREFUL"):
             assert r["decision"] == "accept" and r["control_wrong"] <= 1
         if r["decision"] == "accept":
             assert r["missing"] == 0 and r["control_wrong"] <= 1 and r["control_unknown"] <= 1
@@ -189,8 +196,8 @@ def test_round_trip_with_spammers_and_quitters(s3_endpoint, mturk):
     n_acc = int((reviews["decision"] == "accept").sum())
     assert report.new_labels == len(labels) and report.accepted_assignments == n_acc
     assert report.rejected_assignments == 9 - n_acc
-    assert report.spent_usd == pytest.approx(0.60 * n_acc)
-    assert requester.costs(run) == {"committed_usd": pytest.approx(9 * 0.60), "spent_usd": pytest.approx(0.60 * n_acc)}
+    assert report.spent_usd == pytest.approx(0.63 * n_acc)
+    assert requester.costs(run) == {"committed_usd": pytest.approx(9 * 0.63), "spent_usd": pytest.approx(0.63 * n_acc)}
     # a second harvest brings nothing new and calls no approve / reject
     calls = len(mturk.backend.calls)
     again = requester.harvest(run)
@@ -203,8 +210,8 @@ def test_round_trip_with_spammers_and_quitters(s3_endpoint, mturk):
         mine = reviews[reviews["worker_id"] == w]
         assert row["control_correct"] == mine["control_correct"].sum()
         assert row["control_accuracy"] == pytest.approx(mine["control_correct"].sum() / (4 * len(mine)))
-    if "WSPAMMERLEFT000" in stats.index:
-        assert stats.loc["WSPAMMERLEFT000", "control_accuracy"] == 0.5
+    if "ASPAMMERLEFT000" in stats.index:
+        assert stats.loc["ASPAMMERLEFT000", "control_accuracy"] == 0.5
 
 
 def dying_client(endpoint: str, method: str, fail_on: int):
@@ -271,10 +278,10 @@ def test_approve_and_discard_and_worker_blocks(s3_endpoint, mturk):
     launch_and_work(run, requester, store, mturk, mix={"careful": 2, "spammer_left": 1})
     requester.harvest(run)
     reviews = requester.read_reviews(run)
-    spam = reviews[reviews["worker_id"] == "WSPAMMERLEFT000"]
+    spam = reviews[reviews["worker_id"] == "ASPAMMERLEFT000"]
     assert set(spam["decision"]) == {"approve_discard"}
     assert all(mturk.backend.assignments[a].status == "Approved" for a in spam["assignment_id"])
-    assert "WSPAMMERLEFT000" not in set(run.read_labels()["annotator"])
+    assert "ASPAMMERLEFT000" not in set(run.read_labels()["annotator"])
     # "approve" decisions do not count as rejections: nobody blocked
     assert mturk_client(mturk.url).list_worker_blocks()["WorkerBlocks"] == []
 
@@ -286,7 +293,7 @@ def test_approve_and_discard_and_worker_blocks(s3_endpoint, mturk):
     work_all(mturk.backend, workers, rng)
     report = requester.harvest(run)
     blocks = mturk_client(mturk.url).list_worker_blocks()["WorkerBlocks"]
-    assert [b["WorkerId"] for b in blocks] == ["WSPAMMERLEFT000"] and "quality check" in blocks[0]["Reason"]
+    assert [b["WorkerId"] for b in blocks] == ["ASPAMMERLEFT000"] and "quality check" in blocks[0]["Reason"]
     assert any("blocked" in n for n in report.notes)
     requester.launch_batch(run, "req-1", make_pairs(8, 2, "req-1"), rng)
     new_hit = [h for h in mturk.backend.hit_order if mturk.backend.get_status(h) == "Assignable"][0]
@@ -320,7 +327,7 @@ def test_hit_and_worker_block_listings_page_through_with_the_paginator(s3_endpoi
         client.create_hit(MaxAssignments=1, LifetimeInSeconds=600, AssignmentDurationInSeconds=60, Reward="0.01",
                           Title=f"other {k}", Description="not ours", Question=question)
     for k in range(110):
-        client.create_worker_block(WorkerId=f"W{k:03d}", Reason="another requester's block")
+        client.create_worker_block(WorkerId=f"A{k:03d}", Reason="another requester's block")
     config = MTurkConfig(assignments_per_hit=3, budget_usd=50.0, block_after_rejections=1)
     store, run, requester = setup(s3_endpoint, mturk, config)
     rng = np.random.default_rng(4)
@@ -333,13 +340,13 @@ def test_hit_and_worker_block_listings_page_through_with_the_paginator(s3_endpoi
     assert mturk.backend.calls[calls:].count("ListHITs") == 2 and len(mturk.backend.hits) == 121
 
     work_all(mturk.backend, make_workforce(ENV, StoreEyes(store), {"careful": 2, "spammer_left": 1}, rng), rng)
-    client.create_worker_block(WorkerId="WSPAMMERLEFT000", Reason="blocked before")  # sorts after W000..W109
+    client.create_worker_block(WorkerId="ASPAMMERLEFT000", Reason="blocked before")  # sorts after A000..A109
     calls = len(mturk.backend.calls)
     report = requester.harvest(run)
     assert report.rejected_assignments == 1
     assert mturk.backend.calls[calls:].count("ListWorkerBlocks") == 2  # 100 + 11
     assert "CreateWorkerBlock" not in mturk.backend.calls[calls:]  # found blocked already, on page 2
-    assert mturk.backend.blocks["WSPAMMERLEFT000"] == "blocked before"
+    assert mturk.backend.blocks["ASPAMMERLEFT000"] == "blocked before"
 
 
 def test_label_source_factory_and_proximity_training(s3_endpoint, mturk):
@@ -445,4 +452,4 @@ def test_auto_approval_and_abandoned_assignments(s3_endpoint):
         assert reviews.loc[spammer.worker_id, "decision"] == "approve_discard"  # paid already, answers unused
         assert report.new_labels == 8 and set(run.read_labels()["annotator"]) == {careful.worker_id}
         assert not {"ApproveAssignment", "RejectAssignment"} & set(server.backend.calls)
-        assert requester.costs(run)["spent_usd"] == pytest.approx(1.20)
+        assert requester.costs(run)["spent_usd"] == pytest.approx(2 * 0.63)

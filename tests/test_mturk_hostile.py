@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import xml.etree.ElementTree as ET
+from decimal import Decimal
 
 import boto3
 import botocore.config
@@ -63,61 +64,62 @@ def test_every_hostile_submission_gets_a_recorded_reason_and_good_ones_survive(w
             '<FreeText>&lol2;</FreeText></Answer></QuestionFormAnswers>')
     script = "<script>alert('x')</script><img src=x onerror=alert(1)>"
     cases = {
-        "WGOOD1": valid,
-        "WTRUNC": valid[: len(valid) // 2],
-        "WGARBAGE": "\x00\x01 not xml at all \xff",
-        "WEMPTY": "",
-        "WDTD": bomb,
-        "WROOT": "<html><body>hi</body></html>",
-        "WUNKNOWNID": answers_xml({**good, "q99": "left", "evil": "right"}),
-        "WONLYUNKNOWN": answers_xml({f"x{k}": "left" for k in range(12)}),
-        "WREPEAT": valid.replace("</QuestionFormAnswers>",
+        "AGOOD1": valid,
+        "ATRUNC": valid[: len(valid) // 2],
+        "AGARBAGE": "\x00\x01 not xml at all \xff",
+        "AEMPTY": "",
+        "ADTD": bomb,
+        "AROOT": "<html><body>hi</body></html>",
+        "AUNKNOWNID": answers_xml({**good, "q99": "left", "evil": "right"}),
+        "AONLYUNKNOWN": answers_xml({f"x{k}": "left" for k in range(12)}),
+        "AREPEAT": valid.replace("</QuestionFormAnswers>",
                                  "<Answer><QuestionIdentifier>q00</QuestionIdentifier><FreeText>unknown</FreeText>"
                                  "</Answer></QuestionFormAnswers>"),
-        "WHUGE": answers_xml({**good, "comment": "A" * 100_000}),
-        "WLONGCOMMENT": answers_xml({**good, "comment": "B" * 5000}),
-        "WSCRIPTCOMMENT": answers_xml({**good, "comment": script}),
-        "WSCRIPTVALUE": answers_xml({**good, "q03": script}),
-        "WGOOD2": valid,
+        "AHUGE": answers_xml({**good, "comment": "A" * 100_000}),
+        "ALONGCOMMENT": answers_xml({**good, "comment": "B" * 5000}),
+        "ASCRIPTCOMMENT": answers_xml({**good, "comment": script}),
+        "ASCRIPTVALUE": answers_xml({**good, "q03": script}),
+        "AGOOD2": valid,
     }
     ids = {w: server.backend.inject_assignment(hit_id, w, xml) for w, xml in cases.items()}
-    dup = server.backend.inject_assignment(hit_id, "WGOOD1", valid)  # the same worker submits the HIT twice
+    dup = server.backend.inject_assignment(hit_id, "AGOOD1", valid)  # the same worker submits the HIT twice
     report = requester.harvest(run)  # must not raise
     by_id = {x["assignment_id"]: x for x in requester.read_reviews(run).to_dict("records")}
     r = {w: by_id[a] for w, a in ids.items()}
     assert len(requester.read_reviews(run)) == len(cases) + 1
     status = {w: server.backend.assignments[a].status for w, a in ids.items()}
 
-    for w in ("WGOOD1", "WGOOD2", "WUNKNOWNID", "WREPEAT", "WLONGCOMMENT", "WSCRIPTCOMMENT"):
+    for w in ("AGOOD1", "AGOOD2", "AUNKNOWNID", "AREPEAT", "ALONGCOMMENT", "ASCRIPTCOMMENT"):
         assert r[w]["decision"] == "accept" and status[w] == "Approved", w
-    assert "malformed or truncated" in r["WTRUNC"]["reason"]
-    assert "malformed or truncated" in r["WGARBAGE"]["reason"]
-    assert r["WEMPTY"]["reason"] == "answer is empty"
-    assert "DTD" in r["WDTD"]["reason"]
-    assert "not QuestionFormAnswers" in r["WROOT"]["reason"]
-    assert "bytes, more than the 65536 accepted" in r["WHUGE"]["reason"]
-    for w in ("WTRUNC", "WGARBAGE", "WEMPTY", "WDTD", "WROOT", "WHUGE"):
-        assert r[w]["decision"] == "reject" and status[w] == "Rejected", w
-        assert "could not be read" in server.backend.assignments[ids[w]].feedback
-    assert any("unknown question id 'q99'" in p for p in r["WUNKNOWNID"]["problems"])
-    assert any("'evil'" in p for p in r["WUNKNOWNID"]["problems"])
-    assert r["WONLYUNKNOWN"]["decision"] == "reject" and r["WONLYUNKNOWN"]["missing"] == 12
-    assert "unanswered" in server.backend.assignments[ids["WONLYUNKNOWN"]].feedback
-    assert any("answered more than once" in p for p in r["WREPEAT"]["problems"])
-    assert len(r["WLONGCOMMENT"]["comment"]) == MAX_FREE_TEXT_CHARS
-    assert any("cut to 500" in p for p in r["WLONGCOMMENT"]["problems"])
-    assert r["WSCRIPTCOMMENT"]["comment"] == script  # kept as inert text, never as markup
-    assert r["WSCRIPTVALUE"]["decision"] == "reject" and any("q03" in p for p in r["WSCRIPTVALUE"]["problems"])
+    assert "malformed or truncated" in r["ATRUNC"]["reason"]
+    assert "malformed or truncated" in r["AGARBAGE"]["reason"]
+    assert r["AEMPTY"]["reason"] == "answer is empty"
+    assert "DTD" in r["ADTD"]["reason"]
+    assert "not QuestionFormAnswers" in r["AROOT"]["reason"]
+    assert "bytes, more than the 65536 accepted" in r["AHUGE"]["reason"]
+    for w in ("ATRUNC", "AGARBAGE", "AEMPTY", "ADTD", "AROOT", "AHUGE"):  # the default rule: approve and discard
+        assert r[w]["decision"] == "approve_discard" and status[w] == "Approved", w
+        assert "could not be read, which may be our fault" in server.backend.assignments[ids[w]].feedback
+        assert "approved and paid, but its answers are not used" in server.backend.assignments[ids[w]].feedback
+    assert any("unknown question id 'q99'" in p for p in r["AUNKNOWNID"]["problems"])
+    assert any("'evil'" in p for p in r["AUNKNOWNID"]["problems"])
+    assert r["AONLYUNKNOWN"]["decision"] == "reject" and r["AONLYUNKNOWN"]["missing"] == 12
+    assert "unanswered" in server.backend.assignments[ids["AONLYUNKNOWN"]].feedback
+    assert any("answered more than once" in p for p in r["AREPEAT"]["problems"])
+    assert len(r["ALONGCOMMENT"]["comment"]) == MAX_FREE_TEXT_CHARS
+    assert any("cut to 500" in p for p in r["ALONGCOMMENT"]["problems"])
+    assert r["ASCRIPTCOMMENT"]["comment"] == script  # kept as inert text, never as markup
+    assert r["ASCRIPTVALUE"]["decision"] == "reject" and any("q03" in p for p in r["ASCRIPTVALUE"]["problems"])
     dup_review = requester.read_reviews(run).set_index("assignment_id").loc[dup]
     assert dup_review["decision"] == "duplicate" and server.backend.assignments[dup].status == "Rejected"
     assert "already submitted" in dup_review["feedback"]
 
     labels = run.read_labels()
-    accepted = [ids[w] for w in ("WGOOD1", "WGOOD2", "WUNKNOWNID", "WREPEAT", "WLONGCOMMENT", "WSCRIPTCOMMENT")]
+    accepted = [ids[w] for w in ("AGOOD1", "AGOOD2", "AUNKNOWNID", "AREPEAT", "ALONGCOMMENT", "ASCRIPTCOMMENT")]
     assert sorted(set(labels["assignment_id"])) == sorted(accepted) and len(labels) == 8 * len(accepted)
     assert labels["label_id"].is_unique
     assert not labels.astype(str).apply(lambda col: col.str.contains("script")).any().any()
-    repeat = labels[labels["assignment_id"] == ids["WREPEAT"]]  # the first answer to q00 counted
+    repeat = labels[labels["assignment_id"] == ids["AREPEAT"]]  # the first answer to q00 counted
     assert len(repeat) == 8
     assert len([n for n in report.notes if "assignment" in n]) >= 10
     # and again: nothing new, nothing raised
@@ -128,11 +130,11 @@ def test_answers_after_expiry_and_listing_repeats_and_missing_hits(world):
     server, run, requester, hit_id, manifest = world
     client = mturk_client(server.url)
     valid = answers_xml(correct_fields(manifest))
-    on_time = server.backend.inject_assignment(hit_id, "WONTIME", valid)
+    on_time = server.backend.inject_assignment(hit_id, "AONTIME", valid)
     client.update_expiration_for_hit(HITId=hit_id, ExpireAt=0)  # expire the HIT now
     assert client.get_hit(HITId=hit_id)["HIT"]["HITStatus"] == "Reviewable"
     assert server.backend.assignable_hits() == []
-    late = server.backend.inject_assignment(hit_id, "WLATE", valid, submit_time=server.backend.clock() + 60)
+    late = server.backend.inject_assignment(hit_id, "ALATE", valid, submit_time=server.backend.clock() + 60)
     # a record for a HIT that MTurk does not know (deleted by hand, other account...)
     run.store.put_bytes(f"{run.base}/mturk/hits/ghost.json", json.dumps(
         {"hit_key": manifest["hit_key"], "hit_id": "GHOSTHIT", "request_id": "req-0", "reward": "0.50",
@@ -164,7 +166,7 @@ def test_answers_after_expiry_and_listing_repeats_and_missing_hits(world):
 
 def test_a_server_fault_is_noted_and_retried_next_harvest(world, monkeypatch):
     server, run, requester, hit_id, manifest = world
-    server.backend.inject_assignment(hit_id, "WA", answers_xml(correct_fields(manifest)))
+    server.backend.inject_assignment(hit_id, "AA", answers_xml(correct_fields(manifest)))
     requester.client = boto3.client("mturk", endpoint_url=server.url, region_name="us-east-1",
                                     aws_access_key_id="testing", aws_secret_access_key="testing",
                                     config=botocore.config.Config(retries={"max_attempts": 1, "mode": "standard"}))
@@ -199,7 +201,7 @@ def test_server_validates_shapes_and_speaks_the_error_protocol(world):
     with pytest.raises(client.exceptions.RequestError, match="Member must not be null"):
         _raw_call(server.url, "RejectAssignment", {"AssignmentId": "X"})  # RequesterFeedback missing
     with pytest.raises(client.exceptions.RequestError, match="status of: Submitted"):
-        a = server.backend.inject_assignment(hit_id, "WX", "<x/>")
+        a = server.backend.inject_assignment(hit_id, "AX", "<x/>")
         client.approve_assignment(AssignmentId=a)
         client.reject_assignment(AssignmentId=a, RequesterFeedback="no")
     # an approved assignment approved again: the client's harvest tolerates it (covered in test_mturk)
@@ -213,7 +215,9 @@ def test_server_validates_shapes_and_speaks_the_error_protocol(world):
     client.delete_hit(HITId=hit2["HIT"]["HITId"])
     assert hit2["HIT"]["HITId"] not in {h["HITId"] for h in client.list_hits(MaxResults=100)["HITs"]}
     balance = client.get_account_balance()["AvailableBalance"]
-    assert balance == f"{10000 - 40 * 0.6 - 0.12:.2f}"
+    # MTurk's fees: 40 assignments at $0.50 with Masters: $0.50 + 40% ($0.20) + 5% ($0.025 -> $0.03) = $0.73
+    # each; the second HIT, 1 assignment at $0.10, no Masters: $0.10 + 20% ($0.02) = $0.12
+    assert balance == f"{Decimal('10000') - 40 * Decimal('0.73') - Decimal('0.12'):.2f}" == "9970.68"
 
 
 def _raw_call(url: str, op: str, body: dict):
