@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import time
 import uuid
 from dataclasses import replace
@@ -370,7 +371,7 @@ def finish_round(ctx: RunContext, r: int, started: float, collected: list | None
         log_metrics(client, ctx.mlflow_run_id, record["metrics"], step=record["step"], timestamp_ms=record["timestamp_ms"])
     if "eval_success_rate" in record["metrics"]:  # drawn again whole, so a resume may draw it twice
         log_success_curve(client, ctx.mlflow_run_id, f"{ctx.config.env} / {ctx.config.method} / seed {ctx.config.seed}",
-                          episodes=ctx.config.eval_episodes)
+                          episodes=ctx.config.eval_episodes if ctx.config.eval_batch >= ctx.config.eval_episodes else None)
     crash_point("round.after_metrics")
     state["completed_rounds"] = r
     state["last_tracking_s"] = time.perf_counter() - tracked
@@ -389,6 +390,8 @@ def final_summary(ctx: RunContext) -> dict:
         values = [m.value for m in client.get_metric_history(ctx.mlflow_run_id, key) if final and m.step == final.step]
         return values[-1] if values else float("nan")
 
+    episodes = at_final("eval_episodes")  # logged since evaluations run to a precision
+
     return {
         "run_id": ctx.run_id,
         "mlflow_run_id": ctx.mlflow_run_id,
@@ -396,7 +399,7 @@ def final_summary(ctx: RunContext) -> dict:
         "final_success_rate": final.value if final else float("nan"),
         "final_success_low": at_final("eval_success_low"),
         "final_success_high": at_final("eval_success_high"),
-        "eval_episodes": ctx.config.eval_episodes,
+        "eval_episodes": ctx.config.eval_episodes if math.isnan(episodes) else int(episodes),
         "env_steps": final.step if final else 0,
         "labels_used": int(len(labels)),
         "ui_command": ui_command(ctx.tracking_uri),

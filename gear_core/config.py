@@ -196,7 +196,13 @@ class RunConfig:
     labels_per_round: comparisons requested per round (0 for gcsl).
     max_labels: stop requesting once this many have been requested (0 = no cap).
     oracle_noise: probability the oracle labeller flips an answer.
-    eval_every_rounds / eval_episodes: checkpoint evaluation from rho_0.
+    eval_every_rounds: checkpoint evaluation from rho_0 every this many rounds.
+    eval_episodes / eval_batch / eval_half_width: each evaluation (sampled and greedy
+        alike) runs batches of ``eval_batch`` episodes until the success rate's 95%
+        Wilson interval is at most +-``eval_half_width`` or ``eval_episodes`` have run:
+        20 episodes for 20 of 20, 40 for 36 of 40, 100 near 0.5 (+-0.1).
+        ``eval_episodes=10`` is the paper's 10-episode protocol (and what a run stored
+        before the batches ran).
     eval_video_frames: frames of the evaluation video logged at each evaluation (an
         episode from rho_0, evenly subsampled; a MuJoCo render costs up to 0.3 s a
         frame); 0 logs no video.
@@ -218,7 +224,9 @@ class RunConfig:
     max_labels: int = 0
     oracle_noise: float = 0.0
     eval_every_rounds: int = 5
-    eval_episodes: int = 10
+    eval_episodes: int = 100
+    eval_batch: int = 10
+    eval_half_width: float = 0.1
     eval_temperature: float = 1.0
     eval_video_frames: int = 60
     collect_ahead: bool = False
@@ -252,8 +260,12 @@ class RunConfig:
         if not isinstance(self.eval_video_frames, int) or isinstance(self.eval_video_frames, bool) \
                 or self.eval_video_frames < 0:
             raise ValueError(f"eval_video_frames must be an integer >= 0 (0: no video), got {self.eval_video_frames!r}")
-        if self.eval_every_rounds <= 0 or self.eval_episodes <= 0:
-            raise ValueError("eval_every_rounds and eval_episodes must be > 0")
+        if self.eval_every_rounds <= 0 or self.eval_episodes <= 0 or self.eval_batch <= 0:
+            raise ValueError("eval_every_rounds, eval_episodes and eval_batch must be > 0, got "
+                             f"{self.eval_every_rounds}, {self.eval_episodes}, {self.eval_batch}")
+        if not 0.0 < self.eval_half_width <= 1.0:
+            raise ValueError(f"eval_half_width must be in (0, 1] (the 95% interval's half width to stop at), "
+                             f"got {self.eval_half_width!r}")
 
     @property
     def uses_labels(self) -> bool:

@@ -70,6 +70,44 @@ class EvaluationResult:
                 f"{prefix}mean_oracle_distance": self.mean_distance, f"{prefix}mean_steps": float(self.steps.mean())}
 
 
+def half_width(result: "EvaluationResult") -> float:
+    """Half the width of the result's 95% Wilson interval."""
+    low, high = result.success_interval
+    return (high - low) / 2
+
+
+def merge_results(results: list[EvaluationResult]) -> EvaluationResult:
+    """The episodes of several evaluations of one policy and goal as one."""
+    if len(results) == 1:
+        return results[0]
+    cat = lambda name: np.concatenate([getattr(r, name) for r in results])  # noqa: E731
+    joined = lambda name: tuple(x for r in results for x in getattr(r, name))  # noqa: E731
+    return EvaluationResult(success=cat("success"), final_distance=cat("final_distance"), steps=cat("steps"),
+                            goal=results[0].goal, trajectories=joined("trajectories"), actions=joined("actions"),
+                            distances=joined("distances"), reached=joined("reached"))
+
+
+def evaluate_to_precision(make_env, policy, batch: int, max_episodes: int, target_half_width: float,
+                          rng: np.random.Generator, goal: np.ndarray | None = None,
+                          temperature: float = 0.0) -> EvaluationResult:
+    """Batches of ``batch`` episodes from rho_0 until the success rate's 95% Wilson
+    interval is at most +-``target_half_width`` or ``max_episodes`` have run (the last
+    batch cut to fit). ``batch`` = ``max_episodes`` is a fixed-size evaluation (the
+    paper's: 10). The envs of the first batch serve the later ones."""
+    if batch <= 0 or max_episodes < batch:
+        raise ValueError(f"need 0 < batch ({batch}) <= max_episodes ({max_episodes})")
+    pool = [make_env() for _ in range(batch)]
+    results: list[EvaluationResult] = []
+    while True:
+        n = sum(len(r.success) for r in results)
+        k = min(batch, max_episodes - n)
+        envs = iter(pool)
+        results.append(evaluate_policy(lambda: next(envs), policy, k, rng, goal=goal, temperature=temperature))
+        merged = merge_results(results)
+        if len(merged.success) >= max_episodes or half_width(merged) <= target_half_width:
+            return merged
+
+
 def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
                     goal: np.ndarray | None = None, temperature: float = 0.0) -> EvaluationResult:
     """Rolls the policy out from ``episodes`` rho_0 samples: greedily, or sampling

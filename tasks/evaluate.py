@@ -10,7 +10,7 @@ import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from gear_core.evaluation import evaluate_policy
+from gear_core.evaluation import evaluate_to_precision
 from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
 from infra.tracking import log_bytes
@@ -35,12 +35,17 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
     if policy is None:
         raise RuntimeError(f"no policy checkpoint up to round {round_index} in {ctx.store.base}")
     rng = np.random.default_rng(ctx.seed_for("evaluate", round_index))
-    result = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng,
-                             temperature=ctx.config.eval_temperature)
+    c = ctx.config
+    run = lambda temperature: evaluate_to_precision(  # noqa: E731
+        ctx.make_env, policy, min(c.eval_batch, c.eval_episodes), c.eval_episodes, c.eval_half_width, rng,
+        temperature=temperature)
+    result = run(c.eval_temperature)
     metrics = result.as_metrics()
+    metrics["eval_episodes"] = float(len(result.success))
     rollouts = {"greedy": result}
-    if ctx.config.eval_temperature > 0:
-        greedy = evaluate_policy(ctx.make_env, policy, ctx.config.eval_episodes, rng, temperature=0.0)
+    if c.eval_temperature > 0:
+        greedy = run(0.0)
+        metrics["eval_greedy_episodes"] = float(len(greedy.success))
         metrics["eval_greedy_success_rate"] = greedy.success_rate
         metrics["eval_greedy_success_low"], metrics["eval_greedy_success_high"] = greedy.success_interval
         rollouts = {"sampled": result, "greedy": greedy}

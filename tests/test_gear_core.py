@@ -344,3 +344,33 @@ def test_wilson_interval_in_closed_form():
     for bad in [(11, 10), (-1, 10), (0, 0)]:
         with pytest.raises(ValueError):
             wilson_interval(*bad)
+
+
+def test_an_evaluation_runs_batches_until_its_interval_is_narrow_enough():
+    """Batches of 10 until the 95% interval is +-0.1 or 100 episodes: the stop is the
+    first batch boundary where the closed-form interval is narrow enough."""
+    from envs import make_env
+    from gear_core.evaluation import evaluate_to_precision, wilson_interval
+
+    class StandStill:  # the no-op: an episode succeeds only if it starts within 0.05 of the goal
+        def act(self, states, goals, rng, temperature=0.0):
+            return np.zeros(len(states), dtype=np.int64)
+
+    def stops(goal):
+        result = evaluate_to_precision(lambda: make_env("four_rooms"), StandStill(), 10, 100, 0.1,
+                                       np.random.default_rng(0), goal=np.array(goal))
+        n = len(result.success)
+        widths = {k: np.subtract(*wilson_interval(int(result.success[:k].sum()), k)[::-1]) / 2 for k in range(10, n + 1, 10)}
+        assert all(widths[k] > 0.1 for k in widths if k < n)  # it did not stop early
+        assert n == 100 or widths[n] <= 0.1  # and stopped at the first boundary it could
+        assert len(result.trajectories) == n and n % 10 == 0
+        return n, result.success_rate
+
+    assert stops((0.4, -0.4)) == (20, 1.0)  # 10 of 10: [0.72, 1] is +-0.14; 20 of 20: [0.84, 1]
+    assert stops((-0.4, 0.4)) == (20, 0.0)  # never: the same width from below
+    n, rate = stops((0.4, -0.35))  # the goal at rho_0's edge: about half the starts are on it
+    assert n == 100 and 0.3 < rate < 0.7
+    with pytest.raises(ValueError, match="batch"):
+        evaluate_to_precision(lambda: make_env("four_rooms"), StandStill(), 20, 10, 0.1, np.random.default_rng(0))
+
+
