@@ -152,9 +152,11 @@ def cmd_run(args) -> int:
         from flows.task_runners import make_task_runner
         from infra.blob_store import open_store
         from infra.tracking import check_tracking_uri, prepare_tracking_store
+        from tasks.labels import check_label_settings
 
         progress.status("checking the run")
         build_config(args.env, args.method, args.labeler, args.steps, args.seed, overrides)  # fail before any work
+        check_label_settings(args.labeler)  # GEAR_MTURK_* values too
         check_tracking_uri(args.tracking_uri)
         runner = make_task_runner(args.task_runner, args.dask_address, args.dask_workers)  # an unreachable cluster fails here
         open_store(args.data_dir, endpoint_url=args.s3_endpoint_url)  # an unusable data dir fails here, with its name

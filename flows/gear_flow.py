@@ -60,7 +60,8 @@ from infra.tracking import (
 from tasks.collect import collect, collection_metrics, steps_through_round
 from tasks.context import RunContext
 from tasks.evaluate import evaluate
-from tasks.labels import harvest_labels, harvest_metrics, label_metrics, label_request, mturk_hit_ids
+from tasks.labels import (check_label_settings, harvest_labels, harvest_metrics, label_metrics, label_request,
+                          label_trouble_metrics, mturk_hit_ids)
 from tasks.preflight import check_run_files
 from tasks.publish import publish_policy
 from tasks.records import record_name
@@ -274,17 +275,20 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
         requested = label_request.submit(ctx, r, wait_for=collected)
         harvested = harvest_labels.submit(ctx, r, wait_for=[requested])
         futures["proximity"] = train_proximity.submit(ctx, r, wait_for=[harvested])
+        futures["request"] = requested
         futures["harvest"] = harvested
     metrics: dict[str, float] = collection_metrics([f.result() for f in collected])
     report_phase(ctx.run_id, r, "training")
-    for name, fut in futures.items():
-        out = fut.result()
+    outs = {name: fut.result() for name, fut in futures.items()}
+    for name, out in outs.items():
         if name == "harvest":
             metrics["labels_new_harvested"] = float(out["new_labels"])
             metrics.update(harvest_metrics(out["accepted_assignments"], out["rejected_assignments"],
                                            out["spent_usd"], c.labeler))
-        else:
+        elif name != "request":
             metrics.update(out["metrics"])
+    if c.uses_labels:  # crowd trouble never stops the round: it is counted (label_request, harvest_labels)
+        metrics.update(label_trouble_metrics(outs["request"], outs["harvest"]))
     env_steps = steps_through_round(ctx, r)
     if r == 0 or r % c.eval_every_rounds == 0 or r == c.n_rounds:
         report_phase(ctx.run_id, r, "evaluating")
@@ -318,6 +322,7 @@ def gear_run_flow(env: str = "four_rooms", method: str = "gear", labeler: str = 
     if collectors is not None:
         overrides["collectors"] = collectors
     config = build_config(env, method, labeler, steps, seed, overrides)
+    check_label_settings(config.labeler)  # e.g. GEAR_MTURK_REWARD / _BUDGET_USD refused before any work
     ctx, first = open_run(config, data_dir, tracking_uri, run_id, s3_endpoint_url, tuple(overrides))
     config = ctx.config
     logger.info("run %s (MLflow run %s): rounds %d..%d, %d collector(s)", ctx.run_id, ctx.mlflow_run_id, first,

@@ -5,6 +5,9 @@ Layout under the store root (the same on disk and on S3)::
     runs/<run_id>/trajectories/shard-000007-c001.parquet  round 7 of collector 1: one row a
                                                       env step (immutable)
     runs/<run_id>/requests/<request_id>.parquet       comparison pairs waiting for answers
+    runs/<run_id>/unasked/<request_id>.parquet        pairs of a request the source refused or
+                                                      failed to take (kept for its retries; not
+                                                      a request until a retry succeeds)
     runs/<run_id>/labels/<source>-<batch>.parquet     answered comparisons (immutable)
     runs/<run_id>/evaluations/eval-000010.parquet     every rollout of round 10's evaluation from
                                                       rho_0 (immutable)
@@ -338,6 +341,21 @@ class RunStore:
         key = f"{self.base}/requests/{request_id}.parquet"
         return self._decode_parquet(key, self.store.get_bytes(key))
 
+    def write_unasked(self, request_id: str, pairs: pd.DataFrame) -> str:
+        """The pairs of a request the label source refused or failed to take: kept so a
+        later round asks the same pairs again; ``request_ids`` does not list them."""
+        key = f"{self.base}/unasked/{_check_name('request id', request_id)}.parquet"
+        meta = self.file_metadata("unasked", pairs.columns, LABEL_COLUMN_MEANINGS, request_id=request_id)
+        self.store.put_bytes(key, df_to_parquet_bytes(pairs, meta))
+        return key
+
+    def has_unasked(self, request_id: str) -> bool:
+        return self.store.exists(f"{self.base}/unasked/{_check_name('request id', request_id)}.parquet")
+
+    def read_unasked(self, request_id: str) -> pd.DataFrame:
+        key = f"{self.base}/unasked/{_check_name('request id', request_id)}.parquet"
+        return self._decode_parquet(key, self.store.get_bytes(key))
+
     # ---- labels ------------------------------------------------------------------------
     def write_labels(self, name: str, labels: pd.DataFrame) -> str | None:
         """Write a label shard; labels whose id is already stored are dropped first."""
@@ -450,6 +468,7 @@ class RunStore:
 def _kind_of(key: str) -> str:
     folder = key.rsplit("/", 2)[-2]
     return {"trajectories": "trajectory shard", "labels": "label shard", "requests": "comparison request",
+            "unasked": "comparison request not asked yet",
             "evaluations": "evaluation rollouts file"}.get(folder, "file")
 
 
@@ -459,6 +478,7 @@ def _consequence_of(key: str) -> str:
         "trajectories": "the run goes on without that shard's steps (a round not completed yet collects it again)",
         "labels": "the run goes on without those labels",
         "requests": "the round's comparisons are asked again if the round is not completed yet",
+        "unasked": "the run goes on without asking those comparisons again",
         "evaluations": "the run goes on without that evaluation's rollouts (its metrics are kept in MLflow)",
     }.get(folder, "the run goes on without it")
 
