@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 METHODS = ("gear", "huge", "gcsl")
 MAX_COLLECTORS = 999  # shard names carry the collector id in three digits
 LABELERS = ("oracle", "web", "mturk")
+LABEL_QUERIES = ("random", "ranked")
 
 
 def _positive(owner: str, **values: float) -> None:
@@ -195,6 +196,10 @@ class RunConfig:
         a teleoperation script take them, and each counts in the step budget.
     labels_per_round: comparisons requested per round (0 for gcsl).
     max_labels: stop requesting once this many have been requested (0 = no cap).
+    label_queries: which pairs are asked: ``random`` (uniform over the recent rounds'
+        states) or ``ranked`` (among the states the latest proximity model ranks
+        closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py).
+    label_top_fraction: with ``ranked``, the share of the pool that counts as "closest".
     oracle_noise: probability the oracle labeller flips an answer.
     eval_every_rounds: checkpoint evaluation from rho_0 every this many rounds.
     eval_episodes / eval_batch / eval_half_width: each evaluation (sampled and greedy
@@ -222,6 +227,8 @@ class RunConfig:
     demos: int = 0
     labels_per_round: int = 100
     max_labels: int = 0
+    label_queries: str = "random"
+    label_top_fraction: float = 0.1
     oracle_noise: float = 0.0
     eval_every_rounds: int = 5
     eval_episodes: int = 100
@@ -253,6 +260,10 @@ class RunConfig:
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
         if self.labels_per_round < 0 or self.max_labels < 0:
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
+        if self.label_queries not in LABEL_QUERIES:
+            raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
+        if not 0.0 < self.label_top_fraction <= 1.0:
+            raise ValueError(f"label_top_fraction must be in (0, 1], got {self.label_top_fraction!r}")
         if not 0.0 <= self.oracle_noise <= 0.5:
             raise ValueError(f"oracle_noise must be in [0, 0.5], got {self.oracle_noise}")
         if self.eval_temperature < 0:

@@ -10,11 +10,13 @@ import pandas as pd
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from gear_core.queries import random_pairs, ranked_pairs
 from infra.corruption import CorruptFileError, never_retry_corruption
 from infra.crash_points import crash_point
 from infra.label_sources import HarvestReport, LabelSource, OracleConfig, OracleLabelSource, RequestRefused
 from tasks.buffer import frame_states
-from tasks.context import RunContext
+from tasks.context import RunContext, configure_torch
+from tasks.models import load_latest_proximity
 from tasks.records import record_name
 
 RECENT_SHARDS = 5  # rounds
@@ -43,7 +45,8 @@ def make_label_source(ctx: RunContext, round_index: int, for_request: bool = Tru
 def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.DataFrame:
     """``n_pairs`` pairs of states from the shards of the most recent rounds (every
     collector's), each with a goal: the forward and the backward goal in turn (one
-    proximity model serves both)."""
+    proximity model serves both). Which pairs: ``label_queries`` (gear_core/queries.py);
+    ``ranked`` draws uniformly until a proximity model exists."""
     store = ctx.store
     env = ctx.make_env()
     d = env.spec_.state_dim
@@ -54,9 +57,17 @@ def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.Data
     if len(states) < 2 or n_pairs == 0:
         return pd.DataFrame(columns=["pair_id", "s_i", "s_j", "goal", "request_id"])
     rng = np.random.default_rng(ctx.seed_for("pairs", round_index))
-    i = rng.integers(0, len(states), n_pairs)
-    j = (i + rng.integers(1, len(states), n_pairs)) % len(states)
-    goals = np.where((np.arange(n_pairs) % 2 == 0)[:, None], env.forward_goal, env.backward_goal)
+    forward = np.arange(n_pairs) % 2 == 0
+    goals = np.where(forward[:, None], env.forward_goal, env.backward_goal)
+    model = load_latest_proximity(ctx, upto_round=round_index - 1) if ctx.config.label_queries == "ranked" else None
+    if model is None:
+        i, j = random_pairs(len(states), n_pairs, rng)
+    else:
+        configure_torch()
+        i, j = np.zeros(n_pairs, dtype=np.int64), np.zeros(n_pairs, dtype=np.int64)
+        for goal, rows in ((env.forward_goal, forward), (env.backward_goal, ~forward)):
+            i[rows], j[rows] = ranked_pairs(model.distance(states, goal), int(rows.sum()),
+                                            ctx.config.label_top_fraction, rng)
     request_id = f"round-{round_index:06d}"
     return pd.DataFrame({
         "pair_id": [f"{request_id}-{k:05d}" for k in range(n_pairs)],

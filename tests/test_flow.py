@@ -408,3 +408,29 @@ def test_the_evaluation_video_plays_in_chromium_from_the_mlflow_server(tiny_run,
             browser.close()
     assert played == {"outcome": "ready", "readyState": 4, "canPlay": "probably"}, played
     assert control["outcome"] == "error 4" and control["readyState"] == 0, control
+
+
+def test_ranked_queries_ask_about_the_states_the_latest_proximity_model_ranks_closest(prefect_harness, tmp_path):
+    from envs import make_env
+    from infra.blob_store import LocalBlobStore
+    from infra.checkpoints import proximity_from_bytes
+    from infra.shards import RunStore
+    from tasks.buffer import frame_states
+    from tasks.labels import RECENT_SHARDS
+
+    over = _overrides() | {"label_queries": "ranked", "label_top_fraction": 0.2, "eval_every_rounds": 5}
+    gear_run_flow(steps=1200, seed=4, data_dir=str(tmp_path), run_id="ranked", overrides=over)
+    run = RunStore(LocalBlobStore(tmp_path), "ranked")
+    env = make_env("four_rooms")
+    model, _ = proximity_from_bytes(run.store.get_bytes(run.checkpoint_key("proximity", 1)))
+    pool = np.concatenate([frame_states(run.read_shard(k), "next_obs", 2) for k in run.shards()
+                           if k.round <= 2][-RECENT_SHARDS:])
+    asked = run.read_request("round-000002")
+    for goal, rows in ((env.forward_goal, asked.iloc[::2]), (env.backward_goal, asked.iloc[1::2])):
+        d = model.distance(pool, goal)
+        cutoff = np.sort(d)[int(np.ceil(0.2 * len(pool))) - 1]
+        d_i = model.distance(np.stack(rows["s_i"].to_numpy()), goal)
+        assert (d_i <= cutoff + 1e-9).all()  # s_i among the 20% the round-1 model ranks closest
+        assert np.allclose(np.stack(rows["goal"].to_numpy()), goal)
+    first = run.read_request("round-000000")  # no model yet: uniform, as label_queries=random
+    assert len(first) == 40 and len(asked) == 40

@@ -374,3 +374,25 @@ def test_an_evaluation_runs_batches_until_its_interval_is_narrow_enough():
         evaluate_to_precision(lambda: make_env("four_rooms"), StandStill(), 20, 10, 0.1, np.random.default_rng(0))
 
 
+
+
+def test_ranked_queries_ask_about_the_states_the_model_ranks_closest():
+    from gear_core.queries import random_pairs, ranked_pairs
+
+    rng = np.random.default_rng(0)
+    d = rng.permutation(1000).astype(float)  # state k is the (d[k] + 1)-th closest
+    top = set(np.flatnonzero(d < 100))
+    i, j = ranked_pairs(d, 41, 0.1, rng)
+    assert len(i) == len(j) == 41 and (i != j).all()
+    assert set(i) <= top  # every pair has one of the 10% the model ranks closest
+    assert set(j[:21]) <= top  # the first half orders them among themselves
+    assert len(set(j[21:]) - top) >= 15  # the rest sets them against the whole pool (90% lie outside)
+    i, j = ranked_pairs(np.array([3.0, 1.0, 2.0]), 6, 0.1, rng)  # a top set of at least 2
+    assert set(i) <= {1, 2} and (i != j).all()
+    i, j = random_pairs(5, 200, rng)
+    assert (i != j).all() and set(i) == set(range(5))
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="top_fraction"):
+            ranked_pairs(d, 4, bad, rng)
+    with pytest.raises(ValueError, match="two states"):
+        ranked_pairs(np.zeros(1), 4, 0.5, rng)
