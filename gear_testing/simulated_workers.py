@@ -19,6 +19,8 @@ Kinds of worker (``WorkerProfile.kind``):
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import urllib.parse
 import urllib.request
 from dataclasses import dataclass
@@ -168,3 +170,23 @@ def work_all(backend: MTurkBackend, workers: list[SimulatedWorker], rng: np.rand
             if aid:
                 done.append((workers[k].worker_id, aid))
     return done
+
+
+@contextlib.contextmanager
+def answering(backend: MTurkBackend, workers: list[SimulatedWorker], rng: np.random.Generator, every_s: float = 0.2):
+    """While the block runs, the workers take every open assignment, ``every_s`` apart,
+    in a background thread (a crowd that answers whenever HITs appear)."""
+    stop = threading.Event()
+
+    def answer_forever():
+        while not stop.is_set():
+            work_all(backend, workers, rng)
+            stop.wait(every_s)
+
+    thread = threading.Thread(target=answer_forever, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=10)

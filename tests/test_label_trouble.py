@@ -7,7 +7,6 @@ that raises is counted and tried again 1, 2, 4 ... rounds later."""
 from __future__ import annotations
 
 import logging
-import threading
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ from flows.gear_flow import gear_run_flow
 from gear_core.config import RunConfig
 from gear_testing.mturk_server import LocalMTurkServer, MTurkError
 from gear_testing.s3_server import s3_store
-from gear_testing.simulated_workers import StoreEyes, make_workforce, work_all
+from gear_testing.simulated_workers import StoreEyes, answering, make_workforce
 from infra.blob_store import open_store
 from infra.label_sources import HarvestReport
 from infra.mturk_client import MTurkRequester
@@ -65,18 +64,8 @@ def throttled_crowd(monkeypatch, s3_endpoint, tmp_path):
         mturk.backend.op_CreateHIT = throttled
         rng = np.random.default_rng(0)
         workers = make_workforce(make_env("four_rooms"), StoreEyes(images), {"careful": 4}, rng)
-        stop = threading.Event()
-
-        def answer_forever():
-            while not stop.is_set():
-                work_all(mturk.backend, workers, rng)
-                stop.wait(0.2)
-
-        thread = threading.Thread(target=answer_forever, daemon=True)
-        thread.start()
-        yield mturk
-        stop.set()
-        thread.join(timeout=10)
+        with answering(mturk.backend, workers, rng):
+            yield mturk
 
 
 def test_a_throttled_request_never_stops_the_round_and_is_asked_again(prefect_harness, throttled_crowd, tmp_path,

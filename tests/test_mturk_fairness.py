@@ -7,29 +7,19 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
-from gear_testing.mturk_server import LocalMTurkServer, mturk_client
-from gear_testing.s3_server import s3_store
-from infra.mturk_client import MTurkConfig, MTurkRequester, mturk_config_from_environment
+from infra.mturk_client import MTurkRequester, mturk_config_from_environment
 from infra.mturk_protocol import answers_xml, parse_answers
-from infra.shards import RunStore, parquet_bytes_to_df
-from tests.test_mturk import ENV, make_pairs
-from tests.test_mturk_hostile import correct_fields
+from infra.shards import parquet_bytes_to_df
+from tests.test_mturk import ENV
+from tests.test_mturk_hostile import correct_fields, world  # noqa: F401  (world: a fixture)
 
 
 @pytest.fixture()
-def hit(s3_endpoint):
-    """One HIT of 12 questions open for 40 assignments; ``make(config)`` a requester on it."""
-    with LocalMTurkServer() as server:
-        store = s3_store(s3_endpoint)
-        run = RunStore(store, "fair")
-        requester = MTurkRequester(mturk_client(server.url), ENV, MTurkConfig(assignments_per_hit=40, budget_usd=100),
-                                   store)
-        (hit_id,) = requester.launch_batch(run, "req-0", make_pairs(8), np.random.default_rng(0))
-        manifest = requester._read_json_dir(run, "batches")[0]["hits"][0]
-        yield server, run, requester, hit_id, manifest
+def hit(world):
+    """One HIT of 12 questions open for 40 assignments (test_mturk_hostile's)."""
+    return world
 
 
 def test_an_unreadable_answer_is_approved_and_discarded_by_default_or_rejected_by_rule(hit):

@@ -5,7 +5,6 @@ label, acceptance and cost metrics and the HIT ids, and never a credential."""
 
 import json
 import logging
-import threading
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from envs import make_env
 from flows.gear_flow import gear_run_flow
 from gear_testing.mturk_server import LocalMTurkServer
 from gear_testing.s3_server import s3_store
-from gear_testing.simulated_workers import StoreEyes, make_workforce, work_all
+from gear_testing.simulated_workers import StoreEyes, answering, make_workforce
 from infra.tracking import client_for, download_bytes
 from tests.test_flow import _overrides
 
@@ -33,18 +32,8 @@ def crowd(monkeypatch, s3_endpoint):
             monkeypatch.setenv(k, v)
         rng = np.random.default_rng(0)
         workers = make_workforce(make_env("four_rooms"), StoreEyes(images), {"careful": 4, "spammer_left": 1}, rng)
-        stop = threading.Event()
-
-        def answer_forever():
-            while not stop.is_set():
-                work_all(mturk.backend, workers, rng)
-                stop.wait(0.2)
-
-        thread = threading.Thread(target=answer_forever, daemon=True)
-        thread.start()
-        yield mturk
-        stop.set()
-        thread.join(timeout=10)
+        with answering(mturk.backend, workers, rng):
+            yield mturk
 
 
 def test_mturk_labels_flow_into_training_and_no_secret_reaches_mlflow(prefect_harness, crowd, tmp_path, caplog):
