@@ -54,6 +54,8 @@ class EnvSpec:
     action_meanings: what each action does, one line each (``E: x +0.05``).
     direction_meanings: what the two commanded goals are (direction 0: the task goal,
         1: back to the initial state) in this env's terms.
+    label_budget: the comparisons a run asks at most when its config leaves
+        ``max_labels`` to the env (0: no cap), as measured for the env (bench/RESULTS.md).
     """
 
     name: str
@@ -74,6 +76,7 @@ class EnvSpec:
     state_units: tuple[str, ...] = field(default=())
     action_meanings: tuple[str, ...] = field(default=())
     direction_meanings: tuple[str, ...] = field(default=())
+    label_budget: int = 0
 
     def __post_init__(self) -> None:
         d = len(self.state_low)

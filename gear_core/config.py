@@ -195,7 +195,8 @@ class RunConfig:
         forward and backward (GEAR's "a few teleoperated trajectories"); only envs with
         a teleoperation script take them, and each counts in the step budget.
     labels_per_round: comparisons requested per round (0 for gcsl).
-    max_labels: stop requesting once this many have been requested (0 = no cap).
+    max_labels: stop requesting once this many have been requested (0 = no cap; None,
+        the default: the env's ``label_budget``, 300 for Four Rooms, no cap elsewhere).
     label_queries: which pairs are asked: ``random`` (uniform over the recent rounds'
         states) or ``ranked`` (among the states the latest proximity model ranks
         closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py).
@@ -225,8 +226,8 @@ class RunConfig:
     round_steps: int = 1000
     warmup_steps: int = 1000
     demos: int = 0
-    labels_per_round: int = 100
-    max_labels: int = 0
+    labels_per_round: int = 25
+    max_labels: int | None = None
     label_queries: str = "random"
     label_top_fraction: float = 0.1
     oracle_noise: float = 0.0
@@ -258,7 +259,7 @@ class RunConfig:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
         if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 0:
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
-        if self.labels_per_round < 0 or self.max_labels < 0:
+        if self.labels_per_round < 0 or (self.max_labels is not None and self.max_labels < 0):
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
         if self.label_queries not in LABEL_QUERIES:
             raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
@@ -281,6 +282,10 @@ class RunConfig:
     @property
     def uses_labels(self) -> bool:
         return self.method != "gcsl"
+
+    def label_cap(self, env_label_budget: int) -> int:
+        """The most comparisons the run asks (0: no cap)."""
+        return env_label_budget if self.max_labels is None else self.max_labels
 
     @property
     def uses_density(self) -> bool:

@@ -113,10 +113,10 @@ def _own_pairs(ctx: RunContext, round_index: int, request_id: str, requested: se
     c, store = ctx.config, ctx.store
     if store.has_unasked(request_id):
         return store.read_unasked(request_id)
-    n = c.labels_per_round
-    if c.max_labels:  # only a capped run needs the count of what it asked so far (pending retries included)
+    n, cap = c.labels_per_round, c.label_cap(ctx.spec.label_budget)
+    if cap:  # only a capped run needs the count of what it asked so far (pending retries included)
         already = sum(len(store.read_request(r)) for r in requested) + sum(p["pairs"] for p in pending.values())
-        n = max(0, min(n, c.max_labels - already))
+        n = max(0, min(n, cap - already))
     return comparison_pairs(ctx, round_index, n) if n else pd.DataFrame()
 
 

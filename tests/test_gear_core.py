@@ -396,3 +396,18 @@ def test_ranked_queries_ask_about_the_states_the_model_ranks_closest():
             ranked_pairs(d, 4, bad, rng)
     with pytest.raises(ValueError, match="two states"):
         ranked_pairs(np.zeros(1), 4, 0.5, rng)
+
+
+def test_a_run_asks_at_most_the_env_s_label_budget_unless_its_config_says_otherwise():
+    from envs import env_spec
+    from gear_core.config import RunConfig
+
+    assert env_spec("four_rooms").label_budget == 300 and env_spec("locobot").label_budget == 0
+    assert RunConfig().labels_per_round == 25 and RunConfig().max_labels is None
+    assert RunConfig().label_cap(300) == 300 and RunConfig().label_cap(0) == 0  # the env's
+    assert RunConfig(max_labels=0).label_cap(300) == 0  # no cap, as stored runs say it
+    assert RunConfig(max_labels=2000).label_cap(300) == 2000
+    stored = RunConfig(labels_per_round=100, max_labels=0).to_dict()  # a run stored before: 100 a round, no cap
+    assert RunConfig.from_dict(stored).label_cap(300) == 0 and RunConfig.from_dict(stored).labels_per_round == 100
+    with pytest.raises(ValueError, match="max_labels must be >= 0"):
+        RunConfig(max_labels=-1)
