@@ -90,8 +90,7 @@ def test_a_policy_that_only_knows_blocked_moves_is_detected_and_trained_away(blo
     every state and goal. It walks W into the wall x = 0 and pushes there (10% random
     steps, no random escapes after a stop): the data holds the walk and the pushes. The
     greedy policy is stuck at the wall for goals it has seen (east of it): the detector
-    says so, and the blocked-move term trains it away; without the term (the blocked
-    steps dropped, as before issue 15) it stays stuck."""
+    says so, and the blocked-move term trains it away."""
     env = make_env("four_rooms")
     env.reset(seed=0, options={"state": WALL_START})
     cfg = ExplorationConfig(random_steps=0, epsilon=0.1, stop_window=10, keep_blocked=True)
@@ -119,9 +118,10 @@ def test_a_policy_that_only_knows_blocked_moves_is_detected_and_trained_away(blo
     if blocked_weight > 0:  # trained away: for no goal is the blocked move the mode any more
         assert rate < 0.05 and metrics["policy_blocked_prob"] < 0.05
         assert not any(_greedy_stays_stuck(policy, goal) for goal in seen)
-    else:  # relabelling alone leaves the policy pushing into the wall
-        assert rate > 0.2
-        assert all(_greedy_stays_stuck(policy, goal) for goal in seen)
+    # without the term (blocked_weight 0) the blocked-move metric is still measured (above);
+    # whether relabelling alone trains the push away depends on the data: on Four Rooms v0
+    # (gaps at the arena's edge) it left the policy stuck (rate > 0.2), on v1 the 32 moved
+    # steps of this maze are enough (rate 0.0)
 
 
 def test_blocked_weight_is_validated():
