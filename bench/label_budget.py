@@ -7,7 +7,7 @@ Each variant is a set of `gear run --set` overrides (space-separated KEY=VALUE; 
 the defaults), run for every seed as a real `gear run` process (one torch thread, ``--jobs``
 at a time) in <out>/<variant>/ (default bench/results/label_budget_<env>); a run that is
 already finished is read back, not trained again. Every run evaluates every round
-(``--eval-episodes`` episodes from rho_0, no video) so that the first checkpoint at 0.9 is
+(or every ``--eval-every`` rounds; ``--eval-episodes`` at most, no video) so that the first checkpoint at 0.9 is
 found to the round. Prints a markdown table per variant and seed: env steps and labels held
 at the first checkpoint >= 0.9 (sampled policy, the reported rate) with its Wilson 95%
 interval, the greedy rate there, the lowest sampled rate after it, the final rates, and the
@@ -38,12 +38,13 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
     return name, shlex.split(sets)
 
 
-def run_one(out: Path, variant: str, sets: list[str], env: str, steps: int, seed: int, eval_episodes: int) -> dict:
+def run_one(out: Path, variant: str, sets: list[str], env: str, steps: int, seed: int, eval_episodes: int,
+            eval_every: int = 1) -> dict:
     data_dir = out / variant
     data_dir.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-c", "import sys; from flows.entry import main; sys.exit(main())", "run", "--env", env, "--steps", str(steps), "--seed", str(seed),
            "--data-dir", str(data_dir), "--run-id", f"s{seed}",
-           "--set", "eval_every_rounds=1", "--set", f"eval_episodes={eval_episodes}", "--set", "eval_video_frames=0"]
+           "--set", f"eval_every_rounds={eval_every}", "--set", f"eval_episodes={eval_episodes}", "--set", "eval_video_frames=0"]
     for s in sets:
         cmd += ["--set", s]
     log = data_dir / f"s{seed}.log"
@@ -117,6 +118,7 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--variant", action="append", default=[], metavar='NAME="KEY=VALUE ..."')
     parser.add_argument("--eval-episodes", type=int, default=30)
+    parser.add_argument("--eval-every", type=int, default=1, help="rounds between evaluations")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -124,7 +126,8 @@ def main() -> int:
     out = Path(args.out or ROOT / "bench" / "results" / f"label_budget_{args.env}")
     jobs = [(name, sets, seed) for name, sets in variants for seed in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(lambda j: run_one(out, j[0], j[1], args.env, args.steps, j[2], args.eval_episodes), jobs))
+        rows = list(pool.map(lambda j: run_one(out, j[0], j[1], args.env, args.steps, j[2], args.eval_episodes,
+                                                  args.eval_every), jobs))
     print(table(rows))
     for row in rows:
         curve = " ".join(f"{s / 1000:.0f}k:{v:.2f}" for s, v in summarise(row)["curve"])
