@@ -85,8 +85,8 @@ FOUR_ROOMS_SPEC = EnvSpec(
     action_meanings=move_meanings(ACTION_NAMES, ACTION_DELTAS, ("x", "y"), compass=True),  # into a wall: slides
     direction_meanings=("towards the task goal (0.25, 0.25) in the top-right room",
                         "back to the start (0.4, -0.4) in the bottom-right room"),
-    # 25 comparisons a round up to 300 reached 0.9 from rho_0 as soon as 100 a round did,
-    # or sooner (bench/RESULTS.md, "Labels GEAR needs")
+    # 25 comparisons a round up to 300 reached 0.9 from rho_0 on the same seeds as 100 a
+    # round without a cap, at 1.35x the steps or fewer (bench/RESULTS.md, "Four Rooms v1")
     label_budget=300,
 )
 RHO0_NOISE = 0.02
