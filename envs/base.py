@@ -56,6 +56,8 @@ class EnvSpec:
         1: back to the initial state) in this env's terms.
     label_budget: the comparisons a run asks at most when its config leaves
         ``max_labels`` to the env (0: no cap), as measured for the env (bench/RESULTS.md).
+    labels_per_round: the comparisons asked a round when the config leaves
+        ``labels_per_round`` to the env.
     """
 
     name: str
@@ -77,6 +79,7 @@ class EnvSpec:
     action_meanings: tuple[str, ...] = field(default=())
     direction_meanings: tuple[str, ...] = field(default=())
     label_budget: int = 0
+    labels_per_round: int = 100
 
     def __post_init__(self) -> None:
         d = len(self.state_low)

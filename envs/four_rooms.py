@@ -88,6 +88,7 @@ FOUR_ROOMS_SPEC = EnvSpec(
     # 25 comparisons a round up to 300 reached 0.9 from rho_0 on the same seeds as 100 a
     # round without a cap, at 1.35x the steps or fewer (bench/RESULTS.md, "Four Rooms v1")
     label_budget=300,
+    labels_per_round=25,
 )
 RHO0_NOISE = 0.02
 

@@ -214,6 +214,7 @@ def effective_params(config: RunConfig) -> dict[str, str]:
     return {
         "effective.density.bins": str(tuple(config.density.bins or spec.density_bins)),
         "effective.exploration.episode_length": str(config.exploration.episode_length or spec.episode_length),
+        "effective.labels_per_round": str(config.labels_each_round(spec.labels_per_round)),
         "effective.max_labels": str(config.label_cap(spec.label_budget)),
         "env.state_dim": str(spec.state_dim), "env.n_actions": str(spec.n_actions),
         "env.eval_horizon": str(spec.eval_horizon), "env.success_threshold": str(spec.success_threshold),

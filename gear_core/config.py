@@ -194,7 +194,8 @@ class RunConfig:
     demos: teleoperated trajectories at the start of the warm start, alternating
         forward and backward (GEAR's "a few teleoperated trajectories"); only envs with
         a teleoperation script take them, and each counts in the step budget.
-    labels_per_round: comparisons requested per round (0 for gcsl).
+    labels_per_round: comparisons requested per round (None, the default: the env's, 25 on
+        Four Rooms and 100 elsewhere; 0 asks none).
     max_labels: stop requesting once this many have been requested (0 = no cap; None,
         the default: the env's ``label_budget``, 300 for Four Rooms, no cap elsewhere).
     label_queries: which pairs are asked: ``random`` (uniform over the recent rounds'
@@ -226,7 +227,7 @@ class RunConfig:
     round_steps: int = 1000
     warmup_steps: int = 1000
     demos: int = 0
-    labels_per_round: int = 25
+    labels_per_round: int | None = None
     max_labels: int | None = None
     label_queries: str = "random"
     label_top_fraction: float = 0.1
@@ -259,7 +260,7 @@ class RunConfig:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
         if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 0:
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
-        if self.labels_per_round < 0 or (self.max_labels is not None and self.max_labels < 0):
+        if any(v is not None and v < 0 for v in (self.labels_per_round, self.max_labels)):
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
         if self.label_queries not in LABEL_QUERIES:
             raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
@@ -286,6 +287,10 @@ class RunConfig:
     def label_cap(self, env_label_budget: int) -> int:
         """The most comparisons the run asks (0: no cap)."""
         return env_label_budget if self.max_labels is None else self.max_labels
+
+    def labels_each_round(self, env_labels_per_round: int) -> int:
+        """The comparisons the run asks a round."""
+        return env_labels_per_round if self.labels_per_round is None else self.labels_per_round
 
     @property
     def uses_density(self) -> bool:

@@ -85,6 +85,7 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
     assert run.data.params["density.bins"] == "()" and run.data.params["effective.density.bins"] == str(spec.density_bins)
     assert run.data.params["effective.exploration.episode_length"] == str(spec.episode_length) != "0"
     assert run.data.params["max_labels"] == "None" and run.data.params["effective.max_labels"] == "300"  # the env's
+    assert run.data.params["effective.labels_per_round"] == "40"  # TINY's
     assert run.data.params["env.success_threshold"] == str(spec.success_threshold)
     assert run.data.tags.get("mlflow.source.git.commit") == code_version()["git_commit"]
     assert run.data.tags["gear.package.torch"] == __import__("torch").__version__

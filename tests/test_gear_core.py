@@ -403,7 +403,9 @@ def test_a_run_asks_at_most_the_env_s_label_budget_unless_its_config_says_otherw
     from gear_core.config import RunConfig
 
     assert env_spec("four_rooms").label_budget == 300 and env_spec("locobot").label_budget == 0
-    assert RunConfig().labels_per_round == 25 and RunConfig().max_labels is None
+    assert env_spec("four_rooms").labels_per_round == 25 and env_spec("locobot").labels_per_round == 100
+    assert RunConfig().labels_per_round is None and RunConfig().max_labels is None
+    assert RunConfig().labels_each_round(25) == 25 and RunConfig(labels_per_round=0).labels_each_round(25) == 0
     assert RunConfig().label_cap(300) == 300 and RunConfig().label_cap(0) == 0  # the env's
     assert RunConfig(max_labels=0).label_cap(300) == 0  # no cap, as stored runs say it
     assert RunConfig(max_labels=2000).label_cap(300) == 2000
@@ -411,3 +413,5 @@ def test_a_run_asks_at_most_the_env_s_label_budget_unless_its_config_says_otherw
     assert RunConfig.from_dict(stored).label_cap(300) == 0 and RunConfig.from_dict(stored).labels_per_round == 100
     with pytest.raises(ValueError, match="max_labels must be >= 0"):
         RunConfig(max_labels=-1)
+    with pytest.raises(ValueError, match="labels_per_round and max_labels must be >= 0"):
+        RunConfig(labels_per_round=-5)
