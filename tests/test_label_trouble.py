@@ -80,9 +80,15 @@ def test_a_throttled_request_never_stops_the_round_and_is_asked_again(prefect_ha
     store = RunStore(open_store(str(tmp_path)), "trouble")
     # every round collected and trained, outage or not
     assert [k.round for k in store.shards()] == [0, 1, 2, 3, 4, 5]
-    for kind in ("policy", "proximity", "density"):
+    for kind in ("policy", "density"):
         for r in range(6):
             assert store.store.exists(store.checkpoint_key(kind, r)), (kind, r)
+    # the proximity model trains in every round from the first whose harvest held labels (the
+    # crowd answers when it answers: round 0's HIT may still be open at round 0's harvest)
+    held = [store.read_record(f"harvest_labels-{r:06d}")["labels_held"] for r in range(6)]
+    first = next(r for r in range(6) if held[r] > 0)
+    assert first <= 1 and held[-1] > 0
+    assert all(store.store.exists(store.checkpoint_key("proximity", r)) == (r >= first) for r in range(6))
 
     def history(key):
         return [m.value for m in sorted(client.get_metric_history(run.info.run_id, key), key=lambda m: m.step)]
