@@ -70,12 +70,6 @@ class EvaluationResult:
                 f"{prefix}mean_oracle_distance": self.mean_distance, f"{prefix}mean_steps": float(self.steps.mean())}
 
 
-def half_width(result: "EvaluationResult") -> float:
-    """Half the width of the result's 95% Wilson interval."""
-    low, high = result.success_interval
-    return (high - low) / 2
-
-
 def merge_results(results: list[EvaluationResult]) -> EvaluationResult:
     """The episodes of several evaluations of one policy and goal as one."""
     if len(results) == 1:
@@ -98,14 +92,16 @@ def evaluate_to_precision(make_env, policy, batch: int, max_episodes: int, targe
         raise ValueError(f"need 0 < batch ({batch}) <= max_episodes ({max_episodes})")
     pool = [make_env() for _ in range(batch)]
     results: list[EvaluationResult] = []
+    n = successes = 0
     while True:
-        n = sum(len(r.success) for r in results)
-        k = min(batch, max_episodes - n)
         envs = iter(pool)
-        results.append(evaluate_policy(lambda: next(envs), policy, k, rng, goal=goal, temperature=temperature))
-        merged = merge_results(results)
-        if len(merged.success) >= max_episodes or half_width(merged) <= target_half_width:
-            return merged
+        results.append(evaluate_policy(lambda: next(envs), policy, min(batch, max_episodes - n), rng, goal=goal,
+                                       temperature=temperature))
+        n += len(results[-1].success)
+        successes += int(results[-1].success.sum())
+        low, high = wilson_interval(successes, n)
+        if n >= max_episodes or (high - low) / 2 <= target_half_width:
+            return merge_results(results)
 
 
 def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
