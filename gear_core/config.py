@@ -58,7 +58,11 @@ class PolicyConfig:
     state[t1] at a row t <= t2 takes its action (and its steps ahead) from the last such
     row, so a detour that went round a loop and back is not a way to the goal (the
     steps' states are compared to 6 decimals: exact revisits, as on Four Rooms' grid).
-    Off by default: measured only together with exploration.keep_blocked (bench/RESULTS.md)."""
+    Off by default: measured only together with exploration.keep_blocked (bench/RESULTS.md).
+    relabel_within_episode: t1 and t2 lie in one episode (one commanded goal), as GCSL
+    picks them "in one trajectory"; off, they may lie in any episodes of one stream (one
+    collector's round), so a step taken towards the start before the robot turned
+    round counts as a way to the goal it reached after (bench/RESULTS.md)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -72,6 +76,7 @@ class PolicyConfig:
     blocked_weight: float = 1.0
     blocked_batch_size: int = 64
     erase_loops: bool = False
+    relabel_within_episode: bool = False
 
     def __post_init__(self) -> None:
         if not self.blocked_weight >= 0.0:
@@ -170,7 +175,7 @@ class ExplorationConfig:
 # Fields added after runs were stored, with the value that does what the code did
 # before them: a resumed run keeps its behaviour (a new run gets the dataclass default).
 LEGACY_VALUES: dict[str, dict] = {
-    "policy": {"blocked_weight": 0.0, "erase_loops": False},
+    "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False},
     "exploration": {"keep_blocked": False},
 }
 

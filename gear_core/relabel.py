@@ -27,6 +27,19 @@ def stream_ends(stream_ids: np.ndarray) -> np.ndarray:
     return ends
 
 
+def episode_streams(stream_ids: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """Stream ids split further at every episode boundary (a new commanded goal), for
+    relabelling within one trajectory as GCSL defines it: rows grouped by stream, then
+    by episode; each (stream, episode) run gets an id of its own (0, 1, 2, ...)."""
+    stream_ids, episodes = np.asarray(stream_ids), np.asarray(episodes)
+    if len(stream_ids) != len(episodes):
+        raise ValueError(f"stream_ids ({len(stream_ids)}) and episodes ({len(episodes)}) differ in length")
+    if len(stream_ids) == 0:
+        return np.zeros(0, dtype=np.int64)
+    change = (stream_ids[1:] != stream_ids[:-1]) | (episodes[1:] != episodes[:-1])
+    return np.concatenate([[0], np.cumsum(change)]).astype(np.int64)
+
+
 def hindsight_indices(ends: np.ndarray, window: int, batch: int, rng: np.random.Generator,
                       pool: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (t1, t2) with t1 <= t2 <= ends[t1] and t2 - t1 < window, t1 uniform over

@@ -19,6 +19,7 @@ class Buffer:
     next_states: np.ndarray
     stream_ids: np.ndarray
     teleop: np.ndarray  # the step was teleoperated (a warm-start demo)
+    episodes: np.ndarray  # the collector's episode (one commanded goal) of each row
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -115,7 +116,8 @@ def load_buffer(store: RunStore, state_dim: int, upto_round: int | None = None, 
             break
     if not frames:
         empty = np.zeros((0, state_dim))
-        return Buffer(empty, np.zeros(0, dtype=np.int64), empty, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
+        none = np.zeros(0, dtype=np.int64)
+        return Buffer(empty, none, empty, none, np.zeros(0, dtype=bool), none)
     df = pd.concat(frames[::-1], ignore_index=True).tail(max_rows)
     if keep_demos:
         df = _with_aged_out_demos(store, df, [k for k in keys if k.round == keys[0].round])
@@ -125,6 +127,7 @@ def load_buffer(store: RunStore, state_dim: int, upto_round: int | None = None, 
         next_states=frame_states(df, "next_obs", state_dim),
         stream_ids=stream_ids(df),
         teleop=_teleop_mask(df),
+        episodes=df["episode"].to_numpy(dtype=np.int64) if "episode" in df.columns else np.zeros(len(df), dtype=np.int64),
     )
 
 

@@ -17,7 +17,7 @@ from prefect.cache_policies import NO_CACHE
 
 from gear_core.density import TabularDensity
 from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
-from gear_core.relabel import remove_stationary
+from gear_core.relabel import episode_streams, remove_stationary
 from gear_core.proximity import ProximityModel, train_proximity as bt_train
 from infra.checkpoints import density_to_bytes, policy_to_bytes, proximity_to_bytes
 from infra.corruption import never_retry_corruption
@@ -60,7 +60,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     torch.manual_seed(ctx.seed_for("policy-torch", round_index))
     rng = np.random.default_rng(ctx.seed_for("policy", round_index))
     moved, blocked = split_blocked(buf.states, buf.next_states)  # steps that did not move: never relabelled
-    rows = (buf.states, buf.actions, buf.next_states, buf.stream_ids, buf.teleop)
+    streams = episode_streams(buf.stream_ids, buf.episodes) if c.policy.relabel_within_episode else buf.stream_ids
+    rows = (buf.states, buf.actions, buf.next_states, streams, buf.teleop)
     if len(blocked):  # (without blocked steps, the default, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows

@@ -11,7 +11,7 @@ from gear_core.density import TabularDensity
 from gear_core.exploration import ExplorerCarry, choose_subgoal, demonstrate, explore, ExplorationStats
 from gear_core.policy import GoalPolicy, ema_update, relabel_loss, train_policy
 from gear_core.proximity import ProximityModel, bradley_terry_loss, bradley_terry_prob, train_proximity
-from gear_core.relabel import hindsight_indices, mixed_hindsight_indices, relabel_batch, remove_stationary, stream_ends
+from gear_core.relabel import episode_streams, hindsight_indices, mixed_hindsight_indices, relabel_batch, remove_stationary, stream_ends
 from gear_core.subgoals import sample_subgoal
 from envs import make_env
 
@@ -83,6 +83,18 @@ def test_relabelled_goal_never_precedes_its_step_nor_leaves_its_stream():
     assert (t2 - t1 < 5).all()
     assert (streams[t1] == streams[t2]).all()
     assert set(np.unique(t2 - t1)) == {0, 1, 2, 3, 4}
+
+
+def test_relabelling_within_an_episode_never_pairs_a_step_with_a_later_episodes_goal():
+    streams = np.repeat([0, 0, 1000], [6, 4, 5])
+    episodes = np.repeat([7, 8, 8], [6, 4, 5])  # the round's last episode goes on in the next round's stream
+    ids = episode_streams(streams, episodes)
+    np.testing.assert_array_equal(ids, np.repeat([0, 1, 2], [6, 4, 5]))
+    t1, t2 = hindsight_indices(stream_ends(ids), window=50, batch=20000, rng=np.random.default_rng(0))
+    assert (episodes[t1] == episodes[t2]).all() and (streams[t1] == streams[t2]).all()
+    assert (t2 - t1).max() == 5  # the longest run (6 rows) bounds t2, not the window
+    with pytest.raises(ValueError, match="differ in length"):
+        episode_streams(streams, episodes[:-1])
 
 
 def test_relabel_batch_pairs_each_action_with_a_later_achieved_state():
