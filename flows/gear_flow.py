@@ -87,6 +87,13 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     if config.density.bins and len(config.density.bins) != state_dim:
         raise ValueError(f"density.bins {config.density.bins} must give one count per state dimension "
                          f"of {env} ({state_dim}), or be empty for the env's own")
+    if config.uses_density:  # the reachability part refuses what cannot fit the env
+        from gear_core.parts import reachability_part
+
+        try:
+            reachability_part(config.reachability).check(env_spec(env), config.density)
+        except ValueError as exc:
+            raise ValueError(f"{env}: {exc}") from None
     return config
 
 

@@ -47,11 +47,12 @@ def parse_steps_per_env(items: list[str]) -> dict[str, int]:
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Adds the ``sweep`` sub-command to ``subparsers`` (an argparse sub-parser set)."""
     from flows.cli import _count, _positive_int, add_task_runner_arguments
+    from gear_core.config import METHODS
 
     parser = subparsers.add_parser("sweep", help="train one run per (env, method, seed) side by side; "
                                                  "a results table and a success-curve figure")
     parser.add_argument("--envs", nargs="+", default=["four_rooms"], help="environments (see `gear envs`)")
-    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), help="methods: gear, huge, gcsl")
+    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), help="methods: " + ", ".join(METHODS))
     parser.add_argument("--seeds", nargs="+", type=_seed, default=[0, 1, 2])
     parser.add_argument("--steps", type=_positive_int, default=20_000, help="env-step budget of each run")
     parser.add_argument("--steps-per-env", action="append", default=[], metavar="ENV=N",

@@ -43,61 +43,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from gear_core.config import AutoregressiveDensityConfig  # noqa: F401  (configs live in gear_core.config)
 from gear_core.networks import FourierFeatures
 from gear_core.relabel import stream_ends
 
 FORMAT = "gear-ar-density-1"
 _MAX_BINS = 32767  # cells are stored as int16
-
-
-@dataclass(frozen=True)
-class AutoregressiveDensityConfig:
-    """bins: cells per state dimension (the paper: 20; 10 for LoCoBot, 5 for the pusher
-        and Kitchen), one int for every dimension or one per state dimension; the goal
-        dimensions take the same cells as the state's.
-    hidden: widths of each conditional's hidden ReLU layers (the paper: 512, depth 3;
-        smaller here to keep a fit cheap on a CPU core).
-    fourier_scale: input width multiplier of each conditional's Fourier features; 0
-        feeds the normalised cell centres as they are.
-    lr: Adam learning rate. batch_size: window pairs per gradient step (the paper:
-        4096). steps_per_fit: gradient steps of one ``fit`` call."""
-
-    bins: int | tuple[int, ...] = 20
-    hidden: tuple[int, ...] = (128, 128)
-    fourier_scale: int = 16
-    lr: float = 3e-3
-    batch_size: int = 1024
-    steps_per_fit: int = 300
-
-    def __post_init__(self) -> None:
-        bins = self.bins if isinstance(self.bins, int) else tuple(self.bins)
-        object.__setattr__(self, "bins", bins)
-        object.__setattr__(self, "hidden", tuple(self.hidden))
-        each = (bins,) if isinstance(bins, int) else bins
-        if not each or any(isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= _MAX_BINS for b in each):
-            raise ValueError(f"AutoregressiveDensityConfig.bins must be an integer in [1, {_MAX_BINS}] or one such "
-                             f"integer per state dimension, got {self.bins!r}")
-        if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden):
-            raise ValueError(f"AutoregressiveDensityConfig.hidden must be positive integer widths (one or more), "
-                             f"got {self.hidden!r}")
-        if isinstance(self.fourier_scale, bool) or not isinstance(self.fourier_scale, int) or self.fourier_scale < 0:
-            raise ValueError(f"AutoregressiveDensityConfig.fourier_scale must be an integer >= 0 (0: no Fourier "
-                             f"features), got {self.fourier_scale!r}")
-        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"AutoregressiveDensityConfig.lr must be a finite number > 0, got {self.lr!r}")
-        for name in ("batch_size", "steps_per_fit"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f"AutoregressiveDensityConfig.{name} must be a positive integer, got {v!r}")
-
-    def bins_for(self, state_dim: int) -> tuple[int, ...]:
-        """Cells of each of the ``state_dim`` state dimensions."""
-        if isinstance(self.bins, int):
-            return (self.bins,) * state_dim
-        if len(self.bins) != state_dim:
-            raise ValueError(f"AutoregressiveDensityConfig.bins {self.bins!r} gives {len(self.bins)} dimensions; "
-                             f"the state has {state_dim}: give one count per dimension or a single integer")
-        return self.bins
 
 
 class _Conditional(nn.Module):
@@ -296,6 +247,10 @@ class AutoregressiveDensity:
     def reachable(self, state: np.ndarray, candidates: np.ndarray, threshold: float) -> np.ndarray:
         """Mask of candidates reachable from ``state``: expected count >= threshold."""
         return self.expected_count(state, candidates) >= threshold
+
+    def summary(self) -> dict[str, float]:
+        """Logged each round: the window pairs seen and the gradient steps taken."""
+        return {"density_pairs": float(self.total_pairs), "density_fit_steps": float(self.fit_steps)}
 
     # ---- (de)serialisation as bytes -----------------------------------------------------
     def to_bytes(self) -> bytes:

@@ -6,9 +6,12 @@ run-level knobs; ``RunConfig.to_params()`` flattens it for MLflow.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
-METHODS = ("gear", "huge", "gcsl")
+from gear_core import parts
+
+METHODS = tuple(parts.METHODS)  # the built-in methods (gear_core.parts registers more)
 MAX_COLLECTORS = 999  # shard names carry the collector id in three digits
 LABELERS = ("oracle", "web", "mturk")
 LABEL_QUERIES = ("random", "ranked")
@@ -62,7 +65,12 @@ class PolicyConfig:
     relabel_within_episode: t1 and t2 lie in one episode (one commanded goal), as GCSL
     picks them "in one trajectory"; off, they may lie in any episodes of one stream (one
     collector's round), so a step taken towards the start before the robot turned
-    round counts as a way to the goal it reached after (bench/RESULTS.md)."""
+    round counts as a way to the goal it reached after. Measured on Four Rooms: worse
+    with it (bench/RESULTS.md), so off.
+    state_jitter: each relabelled pair's state is moved by uniform noise of +-state_jitter
+    (state units, every dimension) before the policy sees it, the action kept: on a grid
+    world the stored states all lie on the grid of one step, while evaluation starts
+    from rho_0's noise off it (0: off)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -77,8 +85,12 @@ class PolicyConfig:
     blocked_batch_size: int = 64
     erase_loops: bool = False
     relabel_within_episode: bool = False
+    state_jitter: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.state_jitter, (int, float)) and math.isfinite(self.state_jitter)
+                and self.state_jitter >= 0.0):
+            raise ValueError(f"PolicyConfig.state_jitter must be a finite number >= 0 (state units), got {self.state_jitter!r}")
         if not self.blocked_weight >= 0.0:
             raise ValueError(f"PolicyConfig.blocked_weight must be >= 0, got {self.blocked_weight}")
         if not 0.0 <= self.demo_fraction < 1.0:
@@ -112,16 +124,75 @@ class ProximityConfig:
             raise ValueError(f"ProximityConfig.holdout must be in [0, 1), got {self.holdout}")
 
 
+_MAX_AR_BINS = 32767  # the autoregressive density stores cells as int16
+
+
+@dataclass(frozen=True)
+class AutoregressiveDensityConfig:
+    """bins: cells per state dimension (the paper: 20; 10 for LoCoBot, 5 for the pusher
+        and Kitchen), one int for every dimension or one per state dimension; the goal
+        dimensions take the same cells as the state's.
+    hidden: widths of each conditional's hidden ReLU layers (the paper: 512, depth 3;
+        smaller here to keep a fit cheap on a CPU core).
+    fourier_scale: input width multiplier of each conditional's Fourier features; 0
+        feeds the normalised cell centres as they are.
+    lr: Adam learning rate. batch_size: window pairs per gradient step (the paper:
+        4096). steps_per_fit: gradient steps of one ``fit`` call."""
+
+    bins: int | tuple[int, ...] = 20
+    hidden: tuple[int, ...] = (128, 128)
+    fourier_scale: int = 16
+    lr: float = 3e-3
+    batch_size: int = 1024
+    steps_per_fit: int = 300
+
+    def __post_init__(self) -> None:
+        bins = self.bins if isinstance(self.bins, int) else tuple(self.bins)
+        object.__setattr__(self, "bins", bins)
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        each = (bins,) if isinstance(bins, int) else bins
+        if not each or any(isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= _MAX_AR_BINS for b in each):
+            raise ValueError(f"AutoregressiveDensityConfig.bins must be an integer in [1, {_MAX_AR_BINS}] or one such "
+                             f"integer per state dimension, got {self.bins!r}")
+        if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden):
+            raise ValueError(f"AutoregressiveDensityConfig.hidden must be positive integer widths (one or more), "
+                             f"got {self.hidden!r}")
+        if isinstance(self.fourier_scale, bool) or not isinstance(self.fourier_scale, int) or self.fourier_scale < 0:
+            raise ValueError(f"AutoregressiveDensityConfig.fourier_scale must be an integer >= 0 (0: no Fourier "
+                             f"features), got {self.fourier_scale!r}")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"AutoregressiveDensityConfig.lr must be a finite number > 0, got {self.lr!r}")
+        for name in ("batch_size", "steps_per_fit"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f"AutoregressiveDensityConfig.{name} must be a positive integer, got {v!r}")
+
+    def bins_for(self, state_dim: int) -> tuple[int, ...]:
+        """Cells of each of the ``state_dim`` state dimensions."""
+        if isinstance(self.bins, int):
+            return (self.bins,) * state_dim
+        if len(self.bins) != state_dim:
+            raise ValueError(f"AutoregressiveDensityConfig.bins {self.bins!r} gives {len(self.bins)} dimensions; "
+                             f"the state has {state_dim}: give one count per dimension or a single integer")
+        return self.bins
+
+
 @dataclass(frozen=True)
 class DensityConfig:
     """Tabular reachability density over (state, later state) cell pairs.
     window: the farthest a "later state" lies after its step (stored steps).
     threshold: epsilon, the pair count at which a candidate counts as reachable.
-    bins: cells per state dimension; empty takes the env's ``density_bins``."""
+    bins: cells per state dimension of the tabular density; empty takes the env's
+        ``density_bins``.
+    kind: the reachability model a method with ``from_config`` reachability (``gear``)
+        uses: ``tabular`` or ``autoregressive`` (or any registered in gear_core.parts).
+    autoregressive: the autoregressive density's own settings (its cells, network and fit)."""
 
     window: int = 20
     threshold: float = 5.0
     bins: tuple[int, ...] = ()
+    kind: str = "tabular"
+    autoregressive: AutoregressiveDensityConfig = field(default_factory=AutoregressiveDensityConfig)
 
     def __post_init__(self) -> None:
         _positive("DensityConfig", window=self.window, threshold=self.threshold)
@@ -175,7 +246,8 @@ class ExplorationConfig:
 # Fields added after runs were stored, with the value that does what the code did
 # before them: a resumed run keeps its behaviour (a new run gets the dataclass default).
 LEGACY_VALUES: dict[str, dict] = {
-    "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False},
+    "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False,
+               "state_jitter": 0.0},
     "exploration": {"keep_blocked": False},
 }
 
@@ -250,8 +322,8 @@ class RunConfig:
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; accepted: {', '.join(METHODS)}")
+        parts.method(self.method)  # unknown names: the errors name the accepted ones
+        parts.reachability_part(self.density.kind)
         if self.labeler not in LABELERS:
             raise ValueError(f"unknown labeler {self.labeler!r}; accepted: {', '.join(LABELERS)}")
         if not isinstance(self.steps, int) or self.steps <= 0:
@@ -287,7 +359,16 @@ class RunConfig:
 
     @property
     def uses_labels(self) -> bool:
-        return self.method != "gcsl"
+        return parts.method(self.method).uses_labels
+
+    @property
+    def reachability(self) -> str:
+        """The reachability model's name (``none`` for a method without one)."""
+        return parts.method(self.method).reachability_kind(self.density.kind)
+
+    @property
+    def subgoal_strategy(self) -> str:
+        return parts.method(self.method).subgoals
 
     def label_cap(self, env_label_budget: int) -> int:
         """The most comparisons the run asks (0: no cap)."""
@@ -299,7 +380,7 @@ class RunConfig:
 
     @property
     def uses_density(self) -> bool:
-        return self.method == "gear"
+        return parts.method(self.method).uses_density
 
     @property
     def n_rounds(self) -> int:
@@ -352,7 +433,10 @@ class RunConfig:
         pol["network"] = net(pol["network"])
         prox = dict(d.pop("proximity"))
         prox["network"] = net(prox["network"])
-        dens = DensityConfig(**d.pop("density"))
+        dens = dict(d.pop("density"))
+        if "autoregressive" in dens:
+            dens["autoregressive"] = AutoregressiveDensityConfig(**dens["autoregressive"])
+        dens = DensityConfig(**dens)
         expl = dict(d.pop("exploration"))
         for section, values in ((pol, LEGACY_VALUES["policy"]), (expl, LEGACY_VALUES["exploration"])):
             for key, value in values.items():

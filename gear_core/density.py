@@ -11,6 +11,8 @@ any dimension work, and all updates and queries are vectorised numpy.
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 
 from gear_core.relabel import stream_ends
@@ -85,7 +87,28 @@ class TabularDensity:
         """Mask of candidates reachable from ``state``: count >= threshold."""
         return self.count(state, candidates) >= threshold
 
+    def fit(self, rng: np.random.Generator) -> dict[str, float]:
+        """Nothing to fit: the counts are the model (the reachability-part interface)."""
+        return {}
+
+    def summary(self) -> dict[str, float]:
+        return {"density_pairs": float(self.total_pairs), "density_cell_pairs": float(len(self.keys))}
+
     # ---- (de)serialisation as plain arrays ------------------------------------------------
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **self.to_arrays())
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "TabularDensity":
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            return cls.from_arrays(arrays)
+        except (ValueError, KeyError, OSError) as exc:
+            raise ValueError(f"not a tabular density ({type(exc).__name__}: {exc})") from exc
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"low": self.low, "high": self.high, "bins": self.bins, "keys": self.keys, "counts": self.counts,
                 "total_pairs": np.asarray(self.total_pairs)}

@@ -143,20 +143,25 @@ class _Recorder:
         return out
 
 
-def choose_subgoal(method: str, state: np.ndarray, goal: np.ndarray, candidates: np.ndarray | None,
+def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidates: np.ndarray | None,
                    proximity: _Proximity | None, density: _Density | None, density_threshold: float,
                    config: ExplorationConfig, rng: np.random.Generator, stats: ExplorationStats) -> np.ndarray | None:
-    """The sub-goal to command, or None for random exploration."""
-    if method == "gcsl" or proximity is None or candidates is None or len(candidates) == 0:
+    """The sub-goal to command, or None for random exploration. ``strategy``: a sub-goal
+    strategy of ``gear_core.parts.SUBGOAL_STRATEGIES`` (``task_goal``: the goal itself;
+    ``proximity``: the candidate closest to it by ``proximity``; ``proximity_reachable``:
+    the closest among those ``density`` says are reachable from ``state``)."""
+    if strategy not in ("task_goal", "proximity", "proximity_reachable"):
+        raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: task_goal, proximity, proximity_reachable")
+    if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
         return goal
     n = min(config.n_candidates, len(candidates))
     cand = candidates[rng.integers(0, len(candidates), size=n)]
-    if method == "gear" and config.goal_as_candidate:
+    if strategy == "proximity_reachable" and config.goal_as_candidate:
         cand = np.vstack([cand, goal[None]])
         n += 1
     dist = proximity.distance(cand, goal)
     mask = None
-    if method == "gear" and density is not None:
+    if strategy == "proximity_reachable" and density is not None:
         mask = density.reachable(state, cand, density_threshold)
         stats.candidates_seen += n
         stats.candidates_reachable += int(mask.sum())
@@ -199,13 +204,14 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
     return rec.finish(stats), carry, stats
 
 
-def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _Proximity | None,
+def explore(env, n_steps: int, strategy: str, policy: _Policy | None, proximity: _Proximity | None,
             density: _Density | None, density_threshold: float, candidates: np.ndarray | None,
             config: ExplorationConfig, rng: np.random.Generator, carry: ExplorerCarry,
             on_step=None, report_every: int = 50,
             ) -> tuple[dict[str, np.ndarray], ExplorerCarry, ExplorationStats]:
     """Runs ``n_steps`` env steps from wherever the env is. ``policy=None`` takes
-    uniformly random actions (the warm start). ``on_step(steps so far)``, if given, is
+    uniformly random actions (the warm start); ``strategy`` picks the sub-goals
+    (``choose_subgoal``). ``on_step(steps so far)``, if given, is
     called every ``report_every`` steps (progress display)."""
     spec = env.spec_
     rec = _Recorder(spec.state_dim)
@@ -225,7 +231,7 @@ def explore(env, n_steps: int, method: str, policy: _Policy | None, proximity: _
         while t < episode_length and steps < n_steps:
             s = env.state
             if policy is not None and random_left == 0 and (need_subgoal or t % config.subgoal_every == 0):
-                subgoal = choose_subgoal(method, s, goal, candidates, proximity, density, density_threshold,
+                subgoal = choose_subgoal(strategy, s, goal, candidates, proximity, density, density_threshold,
                                          config, rng, stats)
                 stats.subgoal_choices += 1
                 need_subgoal = False

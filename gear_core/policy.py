@@ -117,17 +117,21 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
             t0, t1 = t1, erase_loops(t1, t2, revisits)
             erased.append(float((t1 != t0).mean()))
         t1_t = torch.as_tensor(t1)
+        x = s_t[t1_t]
+        if config.state_jitter > 0:
+            x = x + torch.as_tensor(rng.uniform(-config.state_jitter, config.state_jitter, size=tuple(x.shape)),
+                                    dtype=x.dtype)
         if use_blocked:  # one forward pass for both terms
             b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
             g = torch.as_tensor(rng.integers(0, len(ns_t), size=config.blocked_batch_size))
-            both = policy.logits(torch.cat([s_t[t1_t], bs_t[b]]), torch.cat([ns_t[torch.as_tensor(t2)], ns_t[g]]))
+            both = policy.logits(torch.cat([x, bs_t[b]]), torch.cat([ns_t[torch.as_tensor(t2)], ns_t[g]]))
             logits, b_logits = both[: len(t1)], both[len(t1):]
             loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
             loss = loss + config.blocked_weight * blocked_loss(b_logits, ba_t[b])
             with torch.no_grad():
                 blocked_p.append(torch.softmax(b_logits, -1).gather(1, ba_t[b][:, None]).mean().item())
         else:
-            logits = policy.logits(s_t[t1_t], ns_t[torch.as_tensor(t2)])
+            logits = policy.logits(x, ns_t[torch.as_tensor(t2)])
             loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -15,6 +15,7 @@ import torch
 from envs import env_spec
 from gear_core.config import NetworkConfig, PolicyConfig, ProximityConfig
 from gear_core.density import TabularDensity
+from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy
 from gear_core.proximity import ProximityModel
 from infra.shards import ShardKey
@@ -97,18 +98,26 @@ def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
     return model, ck
 
 
-def density_to_bytes(density: TabularDensity, counted_shards: list[ShardKey]) -> bytes:
-    arrays = {k: torch.as_tensor(np.asarray(v)) for k, v in density.to_arrays().items()}
+def density_to_bytes(density, counted_shards: list[ShardKey], part: str = "tabular") -> bytes:
+    """A reachability model of the registered ``part`` (gear_core.parts) with the shards
+    it has counted; the model's own bytes are kept as they are."""
+    payload = torch.frombuffer(bytearray(density.to_bytes()), dtype=torch.uint8)
     counted = [[int(k.round), int(k.collector)] for k in sorted(counted_shards)]
-    return _to_bytes({"kind": "density", "arrays": arrays, "counted_shards": counted})
+    return _to_bytes({"kind": "density", "part": part, "payload": payload, "counted_shards": counted})
 
 
-def density_from_bytes(data: bytes) -> tuple[TabularDensity, list[ShardKey]]:
-    """(density, the shards it has counted). Checkpoints from before collectors list
-    bare round numbers: those are collector 0's shards."""
+def density_from_bytes(data: bytes, expected_part: str | None = None) -> tuple[object, list[ShardKey]]:
+    """(density, the shards it has counted). A checkpoint from before the parts holds the
+    tabular density's arrays; checkpoints from before collectors list bare round
+    numbers: those are collector 0's shards. With ``expected_part``, a checkpoint of
+    another part is refused."""
     ck = _from_bytes(data)
     if ck.get("kind") != "density":
         raise ValueError(f"not a density checkpoint (kind={ck.get('kind')!r})")
-    arrays = {k: v.numpy() for k, v in ck["arrays"].items()}
+    part = ck.get("part", "tabular")
+    if expected_part is not None and part != expected_part:
+        raise ValueError(f"the density checkpoint holds a {part!r} density, the run's density.kind is {expected_part!r}")
     counted = [ShardKey(int(x)) if isinstance(x, int) else ShardKey(int(x[0]), int(x[1])) for x in ck["counted_shards"]]
-    return TabularDensity.from_arrays(arrays), counted
+    if "arrays" in ck:
+        return TabularDensity.from_arrays({k: v.numpy() for k, v in ck["arrays"].items()}), counted
+    return reachability_part(part).load(ck["payload"].numpy().tobytes()), counted

@@ -97,7 +97,7 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
     base = c.steps_through_round(round_index - 1) if round_index > 0 else 0
     on_step = step_reporter(ctx.run_id, round_index, collector, base)
     done_before = c.collector_steps(round_index, collector) - n  # the demos' steps
-    out, carry, stats = explore(env, n, c.method, policy, proximity, density, c.density.threshold, candidates,
+    out, carry, stats = explore(env, n, c.subgoal_strategy, policy, proximity, density, c.density.threshold, candidates,
                                 c.exploration, rng, carry,
                                 on_step=(lambda k: on_step(done_before + k)) if on_step else None)
     if demo is not None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import re
 
-from gear_core.density import TabularDensity
 from infra.checkpoints import density_from_bytes, policy_from_bytes, proximity_from_bytes
 from infra.corruption import CorruptFileError, move_aside_hint
 from tasks.context import RunContext
@@ -62,9 +61,9 @@ def load_latest_proximity(ctx: RunContext, upto_round: int | None = None, with_c
 
 
 def load_latest_density(ctx: RunContext, upto_round: int | None = None,
-                        with_counted: bool = False) -> TabularDensity | tuple | None:
+                        with_counted: bool = False):
     found = latest_key(ctx, "density", upto_round)
     if found is None:
         return (None, []) if with_counted else None
-    density, counted = decode_checkpoint(ctx, found[1], density_from_bytes)
+    density, counted = decode_checkpoint(ctx, found[1], lambda data: density_from_bytes(data, ctx.config.reachability))
     return (density, counted) if with_counted else density

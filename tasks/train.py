@@ -15,7 +15,7 @@ import torch
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from gear_core.density import TabularDensity
+from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
 from gear_core.relabel import episode_streams, remove_stationary
 from gear_core.proximity import ProximityModel, train_proximity as bt_train
@@ -109,8 +109,10 @@ def train_proximity(ctx: RunContext, round_index: int) -> dict:
 
 @task(name="train_density", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def train_density(ctx: RunContext, round_index: int) -> dict:
-    """Adds the shards (of every collector) not counted yet to the previous tabular
-    density; each shard is a stream of its own, so no window pair crosses robots."""
+    """Adds the shards (of every collector) not counted yet to the previous round's
+    reachability model (any part registered in gear_core.parts: the run's
+    ``reachability``) and fits it; each shard is a stream of its own, so no window pair
+    crosses robots."""
     store, c = ctx.store, ctx.config
     key, record = store.checkpoint_key("density", round_index), record_name("train_density", round_index)
     if store.store.exists(key):
@@ -119,7 +121,7 @@ def train_density(ctx: RunContext, round_index: int) -> dict:
     spec = ctx.spec
     density, counted = load_latest_density(ctx, upto_round=round_index - 1, with_counted=True)
     if density is None:
-        density, counted = TabularDensity(spec.low, spec.high, c.density.bins or spec.density_bins), []
+        density, counted = reachability_part(c.reachability).create(spec, c.density, ctx.seed_for("density-init", 0)), []
     done = set(counted)
     new = [k for k in store.shards() if k.round <= round_index and k not in done]
     added = 0
@@ -128,9 +130,10 @@ def train_density(ctx: RunContext, round_index: int) -> dict:
         s, ns = frame_states(df, "obs", spec.state_dim), frame_states(df, "next_obs", spec.state_dim)
         moved = remove_stationary(s, ns)  # steps that did not move the robot reach nothing: not counted
         added += density.add_streams(s[moved], ns[moved], stream_ids(df)[moved], c.density.window)
+    fitted = density.fit(np.random.default_rng(ctx.seed_for("density", round_index))) if added else {}
     metrics = write_metrics_record(store, record, {
-        "density_pairs": float(density.total_pairs), "density_cell_pairs": float(len(density.keys)),
+        **density.summary(), **{f"density_{k}": float(v) for k, v in fitted.items()},
         "density_pairs_added": float(added), "time_train_density_s": time.perf_counter() - started})
-    store.store.put_bytes(key, density_to_bytes(density, sorted(set(counted) | set(new))))
+    store.store.put_bytes(key, density_to_bytes(density, sorted(set(counted) | set(new)), part=c.reachability))
     crash_point("train_density.after_checkpoint")
     return {"skipped": False, "metrics": metrics}

@@ -168,11 +168,11 @@ def test_exploration_falls_back_to_random_when_nothing_is_reachable():
     cfg = ExplorationConfig(random_steps=20, epsilon=0.0)
     stats = ExplorationStats()
     cands = np.random.default_rng(0).uniform(-0.6, 0.6, (50, 2))
-    assert choose_subgoal("gear", env.state, env.forward_goal, cands, _ConstDistance(), _NothingReachable(), 5.0,
+    assert choose_subgoal("proximity_reachable", env.state, env.forward_goal, cands, _ConstDistance(), _NothingReachable(), 5.0,
                           cfg, np.random.default_rng(0), stats) is None
     assert stats.no_reachable == 1 and stats.candidates_reachable == 0
     # in the loop: the policy only ever says no-op, so every step that moved was random
-    out, carry, st = explore(env, 200, "gear", _AlwaysNoop(), _ConstDistance(), _NothingReachable(), 5.0, cands,
+    out, carry, st = explore(env, 200, "proximity_reachable", _AlwaysNoop(), _ConstDistance(), _NothingReachable(), 5.0, cands,
                              cfg, np.random.default_rng(0), ExplorerCarry())
     assert len(out["action"]) > 100 and out["random"].all()
     assert st.no_reachable >= 1
@@ -183,7 +183,7 @@ def test_exploration_alternates_goals_and_stops_trigger_random_steps():
     env.reset(seed=0)
     cfg = ExplorationConfig(random_steps=20, epsilon=0.0)
     n = 4 * env.spec_.episode_length
-    out, carry, st = explore(env, n, "gcsl", _AlwaysNoop(), None, None, 5.0, None, cfg,
+    out, carry, st = explore(env, n, "task_goal", _AlwaysNoop(), None, None, 5.0, None, cfg,
                              np.random.default_rng(0), ExplorerCarry())
     assert carry.episode == 4 and carry.direction == 0  # 4 whole episodes: F, B, F, B
     assert set(out["direction"]) <= {0, 1}
@@ -193,7 +193,7 @@ def test_exploration_alternates_goals_and_stops_trigger_random_steps():
 
 # ---- configuration -------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, message", [
-    ({"method": "sac"}, "unknown method 'sac'; accepted: gear, huge, gcsl"),
+    ({"method": "sac"}, "unknown method 'sac'; accepted: gear, gear-ar, huge, gcsl"),
     ({"labeler": "crowd"}, "unknown labeler 'crowd'; accepted: oracle, web, mturk"),
     ({"steps": -5}, "steps .* must be a positive integer, got -5"),
     ({"oracle_noise": 0.9}, "oracle_noise must be in"),
@@ -264,7 +264,7 @@ def test_episode_length_override_sets_how_long_a_goal_is_commanded():
     env = make_env("four_rooms")
     env.reset(seed=0)
     cfg = ExplorationConfig(random_steps=20, epsilon=0.0, episode_length=30)
-    _, carry, _ = explore(env, 90, "gcsl", _AlwaysNoop(), None, None, 5.0, None, cfg,
+    _, carry, _ = explore(env, 90, "task_goal", _AlwaysNoop(), None, None, 5.0, None, cfg,
                           np.random.default_rng(0), ExplorerCarry())
     assert carry.episode == 3  # 90 steps of 30-step episodes, not one and a bit of the env's 100
 
@@ -303,7 +303,7 @@ def test_steps_that_led_to_a_stop_are_cut():
     for cut in (True, False):
         env.reset(seed=0, options={"state": np.array([0.3, -0.3])})
         cfg = ExplorationConfig(random_steps=0, epsilon=0.0, stop_window=10, cut_stalled=cut)
-        runs[cut] = explore(env, 60, "gcsl", _BackAndForth(), None, None, 5.0, None, cfg,
+        runs[cut] = explore(env, 60, "task_goal", _BackAndForth(), None, None, 5.0, None, cfg,
                             np.random.default_rng(0), ExplorerCarry())
     (kept, _, st_cut), (full, _, st_full) = runs[True], runs[False]
     # no random steps after a stop here: a stop every 10 steps, 6 in 60

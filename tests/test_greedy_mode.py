@@ -30,7 +30,7 @@ def _explore_against_the_wall(keep_blocked: bool, n: int = 400):
     env = make_env("four_rooms")
     env.reset(seed=0, options={"state": WALL_START})
     cfg = ExplorationConfig(random_steps=5, epsilon=0.0, stop_window=10, keep_blocked=keep_blocked)
-    return explore(env, n, "gcsl", _PushWest(), None, None, 5.0, None, cfg, np.random.default_rng(0), ExplorerCarry())
+    return explore(env, n, "task_goal", _PushWest(), None, None, 5.0, None, cfg, np.random.default_rng(0), ExplorerCarry())
 
 
 def test_blocked_steps_are_stored_and_recognised_by_their_state():
@@ -94,7 +94,7 @@ def test_a_policy_that_only_knows_blocked_moves_is_detected_and_trained_away(blo
     env = make_env("four_rooms")
     env.reset(seed=0, options={"state": WALL_START})
     cfg = ExplorationConfig(random_steps=0, epsilon=0.1, stop_window=10, keep_blocked=True)
-    out, _, _ = explore(env, 600, "gcsl", _PushWest(), None, None, 5.0, None, cfg, np.random.default_rng(0),
+    out, _, _ = explore(env, 600, "task_goal", _PushWest(), None, None, 5.0, None, cfg, np.random.default_rng(0),
                         ExplorerCarry())
     moved, blocked = split_blocked(out["state"], out["next_state"])
     goals = out["next_state"][moved]
