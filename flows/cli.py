@@ -69,14 +69,18 @@ def set_quiet_defaults() -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from gear_core.config import LABELERS, METHODS
+    from gear_core.config import LABELERS
+    from gear_core.parts import METHODS
+    from infra.plugins import load_part_modules
+
+    load_part_modules()  # methods and parts that $GEAR_PARTS registers are choices too
 
     parser = argparse.ArgumentParser(prog="gear", description="GEAR: reset-free robot learning from asynchronous human feedback")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="train a policy (a Prefect flow, tracked in MLflow)")
     run.add_argument("--env", default="four_rooms", help="environment (see `gear envs`)")
-    run.add_argument("--method", default="gear", choices=METHODS)
+    run.add_argument("--method", default="gear", choices=list(METHODS))
     run.add_argument("--labeler", default="oracle", choices=LABELERS)
     run.add_argument("--steps", type=_positive_int, default=30_000, help="env-step budget")
     run.add_argument("--seed", type=int, default=0)
@@ -196,7 +200,12 @@ def cmd_label_serve(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     set_quiet_defaults()
-    args = build_parser().parse_args(argv)
+    try:
+        parser = build_parser()
+    except ImportError as exc:  # a module $GEAR_PARTS names
+        print(f"gear: error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         if args.command == "run":
             return cmd_run(args)

@@ -47,7 +47,7 @@ def parse_steps_per_env(items: list[str]) -> dict[str, int]:
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Adds the ``sweep`` sub-command to ``subparsers`` (an argparse sub-parser set)."""
     from flows.cli import _count, _positive_int, add_task_runner_arguments
-    from gear_core.config import METHODS
+    from gear_core.parts import METHODS
 
     parser = subparsers.add_parser("sweep", help="train one run per (env, method, seed) side by side; "
                                                  "a results table and a success-curve figure")

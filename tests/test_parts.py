@@ -115,3 +115,24 @@ def test_a_part_that_does_not_fit_the_env_is_refused_with_what_would():
     reachability_part("autoregressive").check(no_bins, DensityConfig())  # its own cells: fits
     with pytest.raises(ValueError, match=r"kitchen: .*bins \(5, 5\) gives 2 dimensions; the state has 4"):
         build_config("kitchen", "gear-ar", "oracle", 1000, 0, {"density.autoregressive.bins": (5, 5)})
+
+
+def test_gear_parts_names_modules_that_register_parts_before_the_cli_reads_its_arguments(tmp_path, monkeypatch,
+                                                                                          capsys):
+    (tmp_path / "lab_parts.py").write_text(
+        "from gear_core.parts import Method, register_method\n"
+        "register_method(Method('gear-lab', 'proximity_reachable', 'autoregressive', 'bradley_terry'))\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("GEAR_PARTS", "lab_parts")
+    from flows.cli import build_parser
+    from gear_core.parts import METHODS
+
+    try:
+        args = build_parser().parse_args(["run", "--method", "gear-lab"])
+        assert args.method == "gear-lab" and build_config("four_rooms", "gear-lab", "oracle", 1000, 0,
+                                                          None).reachability == "autoregressive"
+    finally:
+        METHODS.pop("gear-lab", None)
+    monkeypatch.setenv("GEAR_PARTS", "lab_parts, no_such_lab_module")
+    assert cli_main(["envs"]) == 2
+    assert "GEAR_PARTS='lab_parts, no_such_lab_module': cannot import 'no_such_lab_module'" in capsys.readouterr().err
