@@ -7,11 +7,16 @@ answer whenever HITs are open, so labels arrive asynchronously, as with people; 
 flow never waits for them. The oracle run uses the same env-step budget, seed and
 comparisons requested per round.
 
-    .venv/bin/python bench/mturk_labels.py --steps 20000 --seed 0
+    GEAR_TORCH_THREADS=1 .venv/bin/python bench/mturk_labels.py --steps 30000 --seed 0 --labelers mturk \
+        --keep results/mturk_s0
 
 Prints, for each labeller: success rate from rho_0 (final evaluation), labels stored,
-labels that agree with the oracle, dollars committed and spent (rewards + 20% fee),
-assignments accepted and rejected.
+labels that agree with the oracle, dollars committed and spent (rewards and MTurk's
+fees), assignments accepted and rejected; and, from the evaluations of every
+``--eval-every`` rounds, the env steps, labels and dollars spent at the first checkpoint
+at >= 0.9 (dollars-to-90%). Without ``--labels-per-round`` / ``--max-labels`` the env's
+label schedule runs (25 a round up to 300 on Four Rooms); ``--set KEY=VALUE`` passes any
+other config override.
 """
 
 from __future__ import annotations
@@ -62,8 +67,15 @@ def run_one(labeler: str, args, data_dir: str) -> dict:
     from infra.blob_store import open_store
     from infra.shards import RunStore
 
-    overrides = {"labels_per_round": args.labels_per_round}
-    if args.max_labels:
+    overrides = {"eval_every_rounds": args.eval_every, "eval_episodes": args.eval_episodes, "eval_video_frames": 0}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        overrides[key] = value
+    if args.labels_per_round is not None:
+        overrides["labels_per_round"] = args.labels_per_round
+    if args.max_labels is not None:
         overrides["max_labels"] = args.max_labels
     started = time.time()
     summary = gear_run_flow(env="four_rooms", method="gear", labeler=labeler, steps=args.steps, seed=args.seed,
@@ -75,15 +87,38 @@ def run_one(labeler: str, args, data_dir: str) -> dict:
            "label_agreement": label_agreement(labels, make_env("four_rooms")),
            "requested": int(sum(len(run.read_request(r)) for r in run.request_ids())),
            "wall_s": round(time.time() - started, 1), "run_id": summary["run_id"]}
+    from label_budget import read_run, summarise  # bench/ is on the path when this runs as a script
+
+    row = read_run(Path(data_dir), summary["run_id"])
+    first = summarise(row)
+    out.update(first_steps=first["first_steps"], first_labels=first["first_labels"], min_after=first["min_after"],
+               curve=first["curve"])
+    spent = _history(data_dir, summary["run_id"], "mturk_spent_usd")
+    out["first_spent_usd"] = (max([v for k, v in spent.items() if k <= first["first_steps"]], default=0.0)
+                              if first["first_steps"] is not None and labeler == "mturk" else None)
     return out
+
+
+def _history(data_dir: str, run_id: str, key: str) -> dict[int, float]:
+    import mlflow
+
+    state = json.loads((Path(data_dir) / "runs" / run_id / "run.json").read_text())
+    client = mlflow.MlflowClient(state["tracking_uri"])
+    return {m.step: m.value for m in client.get_metric_history(state["mlflow_run_id"], key)}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000, help="env-step budget of each run")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--labels-per-round", type=int, default=100)
-    parser.add_argument("--max-labels", type=int, default=0, help="cap on comparisons requested (0: none)")
+    parser.add_argument("--labels-per-round", type=int, default=None, help="default: the env's (25 on Four Rooms)")
+    parser.add_argument("--max-labels", type=int, default=None,
+                        help="cap on comparisons requested (0: none; default: the env's, 300 on Four Rooms)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override (repeatable)")
+    parser.add_argument("--labelers", nargs="+", choices=("mturk", "oracle"), default=["mturk", "oracle"])
+    parser.add_argument("--eval-every", type=int, default=1, help="evaluate every this many rounds")
+    parser.add_argument("--eval-episodes", type=int, default=30, help="most episodes an evaluation runs")
+    parser.add_argument("--keep", default=None, help="keep the runs in this folder (default: a temporary one)")
     parser.add_argument("--workers", type=int, default=10, help="simulated workers in the crowd")
     parser.add_argument("--spammers", type=float, default=0.2, help="share of spammers (half random, half left)")
     parser.add_argument("--assignments", type=int, default=1, help="workers per HIT")
@@ -92,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")  # as the CLI: a busy machine
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
 
@@ -106,8 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     n_spam = int(round(args.workers * args.spammers))
     mix = {"careful": args.workers - n_spam, "spammer_random": n_spam - n_spam // 2, "spammer_left": n_spam // 2}
     results = []
-    with tempfile.TemporaryDirectory(prefix="gear-bench-mturk-") as tmp, moto_s3_server() as s3_url, \
+    with tempfile.TemporaryDirectory(prefix="gear-bench-mturk-") as scratch, moto_s3_server() as s3_url, \
             LocalMTurkServer() as mturk:
+        tmp = args.keep or scratch
         images = s3_store(s3_url, bucket="gear-bench-images")
         # fake credentials for the two local servers only; nothing here talks to AWS
         os.environ.update({"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
@@ -117,37 +154,47 @@ def main(argv: list[str] | None = None) -> int:
                            "GEAR_MTURK_ASSIGNMENTS": str(args.assignments)})
         rng = np.random.default_rng(args.seed)
         env = make_env("four_rooms")
-        workers = make_workforce(env, StoreEyes(images), mix, rng)
-        stop = threading.Event()
-        thread = crowd_thread(mturk.backend, workers, rng, stop)
-        try:
-            crowd_dir = str(Path(tmp) / "mturk")
-            res = run_one("mturk", args, crowd_dir)
-        finally:
-            stop.set()
-            thread.join(timeout=30)
-        run = RunStore(open_store(crowd_dir), res["run_id"])
-        requester = mturk_source_from_environment(run, env).requester
-        reviews = requester.read_reviews(run)
-        res.update(requester.costs(run))
-        res["accepted_assignments"] = int((reviews["decision"] == "accept").sum()) if len(reviews) else 0
-        res["rejected_assignments"] = int(reviews["decision"].isin(["reject", "duplicate"]).sum()) if len(reviews) else 0
-        res["rejected_spammer_assignments"] = int(
-            (reviews["worker_id"].str.startswith("ASPAMMER") & (reviews["decision"] != "accept")).sum()) \
-            if len(reviews) else 0
-        res["hits"] = len(requester.created_hits(run))
-        res["crowd"] = mix
-        results.append(res)
-        results.append(run_one("oracle", args, str(Path(tmp) / "oracle")) | {"committed_usd": 0.0, "spent_usd": 0.0})
+        if "mturk" in args.labelers:
+            workers = make_workforce(env, StoreEyes(images), mix, rng)
+            stop = threading.Event()
+            thread = crowd_thread(mturk.backend, workers, rng, stop)
+            try:
+                crowd_dir = str(Path(tmp) / "mturk")
+                res = run_one("mturk", args, crowd_dir)
+            finally:
+                stop.set()
+                thread.join(timeout=30)
+            run = RunStore(open_store(crowd_dir), res["run_id"])
+            requester = mturk_source_from_environment(run, env).requester
+            reviews = requester.read_reviews(run)
+            res.update(requester.costs(run))
+            res["accepted_assignments"] = int((reviews["decision"] == "accept").sum()) if len(reviews) else 0
+            res["rejected_assignments"] = int(reviews["decision"].isin(["reject", "duplicate"]).sum()) if len(reviews) else 0
+            res["rejected_spammer_assignments"] = int(
+                (reviews["worker_id"].str.startswith("ASPAMMER") & (reviews["decision"] != "accept")).sum()) \
+                if len(reviews) else 0
+            res["hits"] = len(requester.created_hits(run))
+            res["crowd"] = mix
+            results.append(res)
+        if "oracle" in args.labelers:
+            results.append(run_one("oracle", args, str(Path(tmp) / "oracle")) | {"committed_usd": 0.0, "spent_usd": 0.0})
 
-    print(f"\nGEAR on Four Rooms, {args.steps} env steps, seed {args.seed}, {args.labels_per_round} comparisons "
-          f"requested a round; crowd {mix}, {args.assignments} assignment(s) a HIT")
+    schedule = (f"{'the env' + chr(39) + 's' if args.labels_per_round is None else args.labels_per_round} comparisons a round, "
+                f"cap {'the env' + chr(39) + 's' if args.max_labels is None else args.max_labels}")
+    print(f"\nGEAR on Four Rooms, {args.steps} env steps, seed {args.seed}, {schedule}, overrides {args.set or 'none'}; "
+          f"crowd {mix}, {args.assignments} assignment(s) a HIT")
     print(f"{'labeler':8s} {'success':>8s} {'labels':>7s} {'agree':>6s} {'$ spent':>8s} {'$ committed':>12s} "
           f"{'accepted':>9s} {'rejected':>9s} {'wall s':>7s}")
     for r in results:
         print(f"{r['labeler']:8s} {r['success_rate']:8.2f} {r['labels']:7d} {r['label_agreement']:6.2f} "
               f"{r['spent_usd']:8.2f} {r['committed_usd']:12.2f} {r.get('accepted_assignments', 0):9d} "
               f"{r.get('rejected_assignments', 0):9d} {r['wall_s']:7.1f}")
+    print(f"\n{'labeler':8s} {'steps to 0.9':>13s} {'labels then':>12s} {'$ then':>8s} {'lowest after':>13s}")
+    for r in results:
+        f = lambda v, fmt: "-" if v is None else fmt.format(v)  # noqa: E731
+        print(f"{r['labeler']:8s} {f(r['first_steps'], '{:.0f}'):>13s} {f(r['first_labels'], '{:.0f}'):>12s} "
+              f"{f(r['first_spent_usd'], '{:.2f}'):>8s} {f(r['min_after'], '{:.2f}'):>13s}")
+        print("  curve: " + " ".join(f"{s // 1000}k:{v:.2f}" for s, v in r["curve"]))
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2, default=str))
     return 0
