@@ -58,6 +58,8 @@ class EnvSpec:
         ``max_labels`` to the env (0: no cap), as measured for the env (bench/RESULTS.md).
     labels_per_round: the comparisons asked a round when the config leaves
         ``labels_per_round`` to the env.
+    state_jitter: the policy's ``state_jitter`` when the config leaves it to the env
+        (state units, every dimension; 0: none).
     """
 
     name: str
@@ -80,6 +82,7 @@ class EnvSpec:
     direction_meanings: tuple[str, ...] = field(default=())
     label_budget: int = 0
     labels_per_round: int = 100
+    state_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         d = len(self.state_low)

@@ -89,6 +89,10 @@ FOUR_ROOMS_SPEC = EnvSpec(
     # round without a cap, at 1.35x the steps or fewer (bench/RESULTS.md, "Four Rooms v1")
     label_budget=300,
     labels_per_round=25,
+    # the stored states lie on the 0.05 grid once the robot has touched an edge, while
+    # evaluation starts from rho_0's noise off it: the policy trains on states moved by up
+    # to a step (bench/RESULTS.md, "Four Rooms v1": the late decline)
+    state_jitter=0.05,
 )
 RHO0_NOISE = 0.02
 

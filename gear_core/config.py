@@ -61,7 +61,9 @@ class PolicyConfig:
     state[t1] at a row t <= t2 takes its action (and its steps ahead) from the last such
     row, so a detour that went round a loop and back is not a way to the goal (the
     steps' states are compared to 6 decimals: exact revisits, as on Four Rooms' grid).
-    Off by default: measured only together with exploration.keep_blocked (bench/RESULTS.md).
+    On by default with exploration.keep_blocked and the env's state_jitter: on Four
+    Rooms v1 the three together reach 0.9 from rho_0 with at most 300 labels on 3 of 3
+    seeds and stay at or above 0.87 after it (bench/RESULTS.md, "Four Rooms v1").
     relabel_within_episode: t1 and t2 lie in one episode (one commanded goal), as GCSL
     picks them "in one trajectory"; off, they may lie in any episodes of one stream (one
     collector's round), so a step taken towards the start before the robot turned
@@ -70,7 +72,8 @@ class PolicyConfig:
     state_jitter: each relabelled pair's state is moved by uniform noise of +-state_jitter
     (state units, every dimension) before the policy sees it, the action kept: on a grid
     world the stored states all lie on the grid of one step, while evaluation starts
-    from rho_0's noise off it (0: off)."""
+    from rho_0's noise off it (0: off; None, the default: the env's ``state_jitter``,
+    0.05 on Four Rooms and 0 elsewhere)."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -83,13 +86,13 @@ class PolicyConfig:
     demo_fraction: float = 0.0
     blocked_weight: float = 1.0
     blocked_batch_size: int = 64
-    erase_loops: bool = False
+    erase_loops: bool = True
     relabel_within_episode: bool = False
-    state_jitter: float = 0.0
+    state_jitter: float | None = None
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.state_jitter, (int, float)) and math.isfinite(self.state_jitter)
-                and self.state_jitter >= 0.0):
+        if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
+                                                  and math.isfinite(self.state_jitter) and self.state_jitter >= 0.0):
             raise ValueError(f"PolicyConfig.state_jitter must be a finite number >= 0 (state units), got {self.state_jitter!r}")
         if not self.blocked_weight >= 0.0:
             raise ValueError(f"PolicyConfig.blocked_weight must be >= 0, got {self.blocked_weight}")
@@ -131,7 +134,8 @@ _MAX_AR_BINS = 32767  # the autoregressive density stores cells as int16
 class AutoregressiveDensityConfig:
     """bins: cells per state dimension (the paper: 20; 10 for LoCoBot, 5 for the pusher
         and Kitchen), one int for every dimension or one per state dimension; the goal
-        dimensions take the same cells as the state's.
+        dimensions take the same cells as the state's. None (the default in a run): the
+        env's ``density_bins``, the tabular density's cells.
     hidden: widths of each conditional's hidden ReLU layers (the paper: 512, depth 3;
         smaller here to keep a fit cheap on a CPU core).
     fourier_scale: input width multiplier of each conditional's Fourier features; 0
@@ -139,7 +143,7 @@ class AutoregressiveDensityConfig:
     lr: Adam learning rate. batch_size: window pairs per gradient step (the paper:
         4096). steps_per_fit: gradient steps of one ``fit`` call."""
 
-    bins: int | tuple[int, ...] = 20
+    bins: int | tuple[int, ...] | None = None
     hidden: tuple[int, ...] = (128, 128)
     fourier_scale: int = 16
     lr: float = 3e-3
@@ -147,11 +151,11 @@ class AutoregressiveDensityConfig:
     steps_per_fit: int = 300
 
     def __post_init__(self) -> None:
-        bins = self.bins if isinstance(self.bins, int) else tuple(self.bins)
+        bins = self.bins if self.bins is None or isinstance(self.bins, int) else tuple(self.bins)
         object.__setattr__(self, "bins", bins)
         object.__setattr__(self, "hidden", tuple(self.hidden))
-        each = (bins,) if isinstance(bins, int) else bins
-        if not each or any(isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= _MAX_AR_BINS for b in each):
+        each = () if bins is None else (bins,) if isinstance(bins, int) else bins
+        if (bins is not None and not each) or any(isinstance(b, bool) or not isinstance(b, int) or not 1 <= b <= _MAX_AR_BINS for b in each):
             raise ValueError(f"AutoregressiveDensityConfig.bins must be an integer in [1, {_MAX_AR_BINS}] or one such "
                              f"integer per state dimension, got {self.bins!r}")
         if not self.hidden or any(isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden):
@@ -169,6 +173,8 @@ class AutoregressiveDensityConfig:
 
     def bins_for(self, state_dim: int) -> tuple[int, ...]:
         """Cells of each of the ``state_dim`` state dimensions."""
+        if self.bins is None:
+            raise ValueError("AutoregressiveDensityConfig.bins is None (the env's density_bins): give the cells")
         if isinstance(self.bins, int):
             return (self.bins,) * state_dim
         if len(self.bins) != state_dim:
@@ -217,9 +223,10 @@ class ExplorationConfig:
         stored (the GEAR code's cut).
     keep_blocked: steps that did not move the robot (next state == state: a push into a
         wall, the no-op) are stored too, cut or not, so the policy learns those moves go
-        nowhere (``policy.blocked_weight``; issue 15); off (the default, the GEAR code's
-        way), they are dropped. Off by default: on Four Rooms seed 1 it cost the sampled
-        rate from rho_0 (bench/RESULTS.md, "Greedy mode and stability")."""
+        nowhere (``policy.blocked_weight``; issue 15), the default; off (the GEAR code's
+        way) they are dropped. On v0 of Four Rooms alone it cost seed 1 its sampled rate;
+        on v1 with ``policy.erase_loops`` and the env's ``policy.state_jitter`` it is the
+        best measured (bench/RESULTS.md, "Four Rooms v1")."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -231,7 +238,7 @@ class ExplorationConfig:
     goal_as_candidate: bool = False
     episode_length: int = 0
     cut_stalled: bool = True
-    keep_blocked: bool = False
+    keep_blocked: bool = True
 
     def __post_init__(self) -> None:
         if self.episode_length < 0:

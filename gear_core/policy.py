@@ -96,6 +96,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
     (the moving average with ``ema``) on up to 512 of them, whatever the weight."""
     ends = stream_ends(stream_ids)
+    jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
     erased = []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
@@ -118,9 +119,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
             erased.append(float((t1 != t0).mean()))
         t1_t = torch.as_tensor(t1)
         x = s_t[t1_t]
-        if config.state_jitter > 0:
-            x = x + torch.as_tensor(rng.uniform(-config.state_jitter, config.state_jitter, size=tuple(x.shape)),
-                                    dtype=x.dtype)
+        if jitter > 0:
+            x = x + torch.as_tensor(rng.uniform(-jitter, jitter, size=tuple(x.shape)), dtype=x.dtype)
         if use_blocked:  # one forward pass for both terms
             b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
             g = torch.as_tensor(rng.integers(0, len(ns_t), size=config.blocked_batch_size))

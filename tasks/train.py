@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -65,7 +66,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     if len(blocked):  # (without blocked steps, the default, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows
-    metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, c.policy, rng, ema=ema,
+    policy_config = c.policy if c.policy.state_jitter is not None else replace(c.policy, state_jitter=spec.state_jitter)
+    metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked])
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))

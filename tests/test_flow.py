@@ -52,10 +52,19 @@ def test_shards_are_written_and_readable_with_pandas(tiny_run):
     assert {"obs_0", "obs_1", "next_obs_0", "action", "goal_0", "subgoal_0", "random_exploration",
             "episode", "step", "direction", "oracle_distance"} <= set(df.columns)
     assert df["action"].between(0, 8).all()
-    # by default (exploration.keep_blocked off) steps that did not move the robot are
-    # not stored: every row moved it
+    # by default (exploration.keep_blocked on) steps that did not move the robot are
+    # stored too, for the policy's blocked-move term: each one is the no-op or a move
+    # the env refuses from that state
+    from envs import make_env
+
     moved = np.hypot(df["next_obs_0"] - df["obs_0"], df["next_obs_1"] - df["obs_1"])
-    assert (moved > 0).all()
+    still = df[moved == 0]
+    assert 0 < len(still) < len(df)
+    env = make_env("four_rooms")
+    for _, row in still.head(50).iterrows():
+        env.reset(seed=0, options={"state": np.array([row["obs_0"], row["obs_1"]]), "goal": env.forward_goal})
+        env.step(int(row["action"]))
+        assert np.allclose(env.state, [row["obs_0"], row["obs_1"]])
     # reset-free: each shard starts where the previous one ended
     first = [pd.read_parquet(f).iloc[0] for f in files]
     last = [pd.read_parquet(f).iloc[-1] for f in files]

@@ -107,7 +107,8 @@ def test_a_policy_that_only_knows_blocked_moves_is_detected_and_trained_away(blo
     assert len(west) > 100 and blocked_mode_rate(policy, out["state"][west], out["action"][west], g) == 1.0
     assert all(_greedy_stays_stuck(policy, goal) for goal in seen)
     cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=300,
-                       batch_size=128, relabel_window=20, relabel_discount=1.0, blocked_weight=blocked_weight)
+                       batch_size=128, relabel_window=20, relabel_discount=1.0, blocked_weight=blocked_weight,
+                       erase_loops=False)
     metrics = train_policy(policy, opt, out["state"][moved], out["action"][moved], goals,
                            np.zeros(len(moved), dtype=np.int64), cfg, np.random.default_rng(2),
                            blocked_states=out["state"][blocked], blocked_actions=out["action"][blocked])
