@@ -33,6 +33,7 @@ from typing import Protocol
 import numpy as np
 
 from gear_core.config import ExplorationConfig
+from gear_core.parts import SUBGOAL_STRATEGIES
 from gear_core.relabel import remove_stationary
 from gear_core.subgoals import sample_subgoal
 
@@ -150,8 +151,8 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     strategy of ``gear_core.parts.SUBGOAL_STRATEGIES`` (``task_goal``: the goal itself;
     ``proximity``: the candidate closest to it by ``proximity``; ``proximity_reachable``:
     the closest among those ``density`` says are reachable from ``state``)."""
-    if strategy not in ("task_goal", "proximity", "proximity_reachable"):
-        raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: task_goal, proximity, proximity_reachable")
+    if strategy not in SUBGOAL_STRATEGIES:
+        raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: {', '.join(SUBGOAL_STRATEGIES)}")
     if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
         return goal
     n = min(config.n_candidates, len(candidates))
