@@ -33,7 +33,7 @@ registered part, so a new density is one module and one ``register_reachability`
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -167,14 +167,26 @@ def _load_tabular(data: bytes):
     return TabularDensity.from_bytes(data)
 
 
+def _ar_config(spec, config):
+    """The autoregressive settings with its cells: given, or the env's ``density_bins``."""
+    ar = config.autoregressive
+    if ar.bins is not None:
+        return ar
+    bins = tuple(getattr(spec, "density_bins", ()) or ())
+    if not bins:
+        raise ValueError(f"density.kind='autoregressive' needs cells for the {len(spec.low)}-D state, and the env "
+                         "gives no density_bins: set density.autoregressive.bins (one integer, or one per dimension)")
+    return replace(ar, bins=bins)
+
+
 def _check_autoregressive(spec, config) -> None:
-    config.autoregressive.bins_for(len(spec.low))  # one int, or one count per dimension
+    _ar_config(spec, config).bins_for(len(spec.low))  # one int, or one count per dimension
 
 
 def _create_autoregressive(spec, config, seed: int):
     from gear_core.ar_density import AutoregressiveDensity
 
-    return AutoregressiveDensity(spec.low, spec.high, config.autoregressive, seed,
+    return AutoregressiveDensity(spec.low, spec.high, _ar_config(spec, config), seed,
                                  periodic_dims=tuple(getattr(spec, "periodic_dims", ()) or ()))
 
 

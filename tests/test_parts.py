@@ -10,7 +10,7 @@ import pytest
 
 from flows.cli import main as cli_main
 from flows.gear_flow import build_config, gear_run_flow
-from gear_core.config import DensityConfig
+from gear_core.config import AutoregressiveDensityConfig, DensityConfig
 from gear_core.density import TabularDensity
 from gear_core.parts import REACHABILITY_MODELS, ReachabilityPart, reachability_part, register_reachability
 from gear_core.relabel import remove_stationary, stream_ends
@@ -112,7 +112,9 @@ def test_a_part_that_does_not_fit_the_env_is_refused_with_what_would():
     with pytest.raises(ValueError, match=r"tabular.*4-D state.*no density_bins.*density.bins.*autoregressive"):
         reachability_part("tabular").check(no_bins, DensityConfig())
     reachability_part("tabular").check(no_bins, DensityConfig(bins=(5, 5, 5, 5)))  # bins given: fits
-    reachability_part("autoregressive").check(no_bins, DensityConfig())  # its own cells: fits
+    with pytest.raises(ValueError, match=r"autoregressive.*4-D state.*no density_bins.*density.autoregressive.bins"):
+        reachability_part("autoregressive").check(no_bins, DensityConfig())
+    reachability_part("autoregressive").check(no_bins, DensityConfig(autoregressive=AutoregressiveDensityConfig(bins=5)))
     with pytest.raises(ValueError, match=r"kitchen: .*bins \(5, 5\) gives 2 dimensions; the state has 4"):
         build_config("kitchen", "gear-ar", "oracle", 1000, 0, {"density.autoregressive.bins": (5, 5)})
 
