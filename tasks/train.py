@@ -63,7 +63,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     moved, blocked = split_blocked(buf.states, buf.next_states)  # steps that did not move: never relabelled
     streams = episode_streams(buf.stream_ids, buf.episodes) if c.policy.relabel_within_episode else buf.stream_ids
     rows = (buf.states, buf.actions, buf.next_states, streams, buf.teleop)
-    if len(blocked):  # (without blocked steps, the default, the buffer is used as it is: no copy a round)
+    if len(blocked):  # (without blocked steps, keep_blocked off, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows
     policy_config = c.policy if c.policy.state_jitter is not None else replace(c.policy, state_jitter=spec.state_jitter)
