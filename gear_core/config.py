@@ -63,7 +63,8 @@ class PolicyConfig:
     steps' states are compared to 6 decimals: exact revisits, as on Four Rooms' grid).
     On by default with exploration.keep_blocked and the env's state_jitter: on Four
     Rooms v1 the three together reach 0.9 from rho_0 with at most 300 labels on 3 of 3
-    seeds and stay at or above 0.87 after it (bench/RESULTS.md, "Four Rooms v1").
+    seeds and stay at or above 0.87 after it (bench/RESULTS.md, "Four Rooms v1"); on the
+    pusher's seed 0 the old defaults did better (0.67 against 0.33 at 30k, one seed).
     relabel_within_episode: t1 and t2 lie in one episode (one commanded goal), as GCSL
     picks them "in one trajectory"; off, they may lie in any episodes of one stream (one
     collector's round), so a step taken towards the start before the robot turned
