@@ -57,8 +57,9 @@ def run_one(out: Path, variant: str, sets: list[str], env: str, steps: int, seed
     return {"variant": variant, "seed": seed, "wall_s": time.time() - started, **read_run(data_dir, f"s{seed}")}
 
 
-def read_run(data_dir: Path, run_id: str) -> dict:
-    """Success and label histories of a finished run, from its MLflow store."""
+def read_run(data_dir: Path, run_id: str, extra: tuple[str, ...] = ()) -> dict:
+    """Success and label histories of a finished run (and of the ``extra`` metrics, by
+    name), from its MLflow store."""
     import json
 
     import mlflow
@@ -68,7 +69,8 @@ def read_run(data_dir: Path, run_id: str) -> dict:
     rid = state["mlflow_run_id"]
     hist = lambda key: {m.step: m.value for m in client.get_metric_history(rid, key)}  # noqa: E731
     return {"success": hist("eval_success_rate"), "greedy": hist("eval_greedy_success_rate"),
-            "lo": hist("eval_success_low"), "hi": hist("eval_success_high"), "labels": hist("labels_total")}
+            "lo": hist("eval_success_low"), "hi": hist("eval_success_high"), "labels": hist("labels_total"),
+            **{key: hist(key) for key in extra}}
 
 
 def summarise(row: dict) -> dict:

@@ -89,22 +89,14 @@ def run_one(labeler: str, args, data_dir: str) -> dict:
            "wall_s": round(time.time() - started, 1), "run_id": summary["run_id"]}
     from label_budget import read_run, summarise  # bench/ is on the path when this runs as a script
 
-    row = read_run(Path(data_dir), summary["run_id"])
+    row = read_run(Path(data_dir), summary["run_id"], extra=("mturk_spent_usd",))
     first = summarise(row)
     out.update(first_steps=first["first_steps"], first_labels=first["first_labels"], min_after=first["min_after"],
                curve=first["curve"])
-    spent = _history(data_dir, summary["run_id"], "mturk_spent_usd")
+    spent = row["mturk_spent_usd"]
     out["first_spent_usd"] = (max([v for k, v in spent.items() if k <= first["first_steps"]], default=0.0)
                               if first["first_steps"] is not None and labeler == "mturk" else None)
     return out
-
-
-def _history(data_dir: str, run_id: str, key: str) -> dict[int, float]:
-    import mlflow
-
-    state = json.loads((Path(data_dir) / "runs" / run_id / "run.json").read_text())
-    client = mlflow.MlflowClient(state["tracking_uri"])
-    return {m.step: m.value for m in client.get_metric_history(state["mlflow_run_id"], key)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -223,8 +223,7 @@ def effective_params(config: RunConfig) -> dict[str, str]:
         "effective.exploration.episode_length": str(config.exploration.episode_length or spec.episode_length),
         "effective.labels_per_round": str(config.labels_each_round(spec.labels_per_round)),
         "effective.max_labels": str(config.label_cap(spec.label_budget)),
-        "effective.policy.state_jitter": str(spec.state_jitter if config.policy.state_jitter is None
-                                             else config.policy.state_jitter),
+        "effective.policy.state_jitter": str(config.policy_state_jitter(spec.state_jitter)),
         "env.state_dim": str(spec.state_dim), "env.n_actions": str(spec.n_actions),
         "env.eval_horizon": str(spec.eval_horizon), "env.success_threshold": str(spec.success_threshold),
         "env.stop_threshold": str(spec.stop_threshold), "env.forward_goal": str(spec.forward_goal),

@@ -11,7 +11,6 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 from gear_core import parts
 
-METHODS = tuple(parts.METHODS)  # the built-in methods (gear_core.parts registers more)
 MAX_COLLECTORS = 999  # shard names carry the collector id in three digits
 LABELERS = ("oracle", "web", "mturk")
 LABEL_QUERIES = ("random", "ranked")
@@ -381,6 +380,10 @@ class RunConfig:
     def label_cap(self, env_label_budget: int) -> int:
         """The most comparisons the run asks (0: no cap)."""
         return env_label_budget if self.max_labels is None else self.max_labels
+
+    def policy_state_jitter(self, env_state_jitter: float) -> float:
+        """The policy's state jitter (``policy.state_jitter``; None: the env's)."""
+        return env_state_jitter if self.policy.state_jitter is None else self.policy.state_jitter
 
     def labels_each_round(self, env_labels_per_round: int) -> int:
         """The comparisons the run asks a round."""

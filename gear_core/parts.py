@@ -104,24 +104,24 @@ def register_reachability(part: ReachabilityPart) -> ReachabilityPart:
     return part
 
 
-def reachability_part(name: str) -> ReachabilityPart:
+def _lookup(registry: dict, name: str, what: str, accepted: list[str]):
     try:
-        return REACHABILITY_MODELS[name]
+        return registry[name]
     except KeyError:
-        raise ValueError(f"unknown density.kind {name!r}; accepted: {', '.join(sorted(REACHABILITY_MODELS))}") from None
+        raise ValueError(f"unknown {what} {name!r}; accepted: {', '.join(accepted)}") from None
+
+
+def reachability_part(name: str) -> ReachabilityPart:
+    return _lookup(REACHABILITY_MODELS, name, "density.kind", sorted(REACHABILITY_MODELS))
 
 
 def register_method(method: Method) -> Method:
     """Adds (or replaces) a named method; every part it names must be known."""
-    if method.subgoals not in SUBGOAL_STRATEGIES:
-        raise ValueError(f"method {method.name!r}: unknown sub-goal strategy {method.subgoals!r}; accepted: "
-                         f"{', '.join(SUBGOAL_STRATEGIES)}")
-    if method.distance not in DISTANCE_MODELS:
-        raise ValueError(f"method {method.name!r}: unknown distance model {method.distance!r}; accepted: "
-                         f"{', '.join(DISTANCE_MODELS)}")
-    if method.learner not in POLICY_LEARNERS:
-        raise ValueError(f"method {method.name!r}: unknown policy learner {method.learner!r}; accepted: "
-                         f"{', '.join(POLICY_LEARNERS)}")
+    for what, value, known in (("sub-goal strategy", method.subgoals, SUBGOAL_STRATEGIES),
+                               ("distance model", method.distance, DISTANCE_MODELS),
+                               ("policy learner", method.learner, POLICY_LEARNERS)):
+        if value not in known:
+            raise ValueError(f"method {method.name!r}: unknown {what} {value!r}; accepted: {', '.join(known)}")
     if method.reachability not in ("none", "from_config"):
         reachability_part(method.reachability)
     if (method.subgoals == "proximity_reachable") != method.uses_density:
@@ -134,10 +134,7 @@ def register_method(method: Method) -> Method:
 
 
 def method(name: str) -> Method:
-    try:
-        return METHODS[name]
-    except KeyError:
-        raise ValueError(f"unknown method {name!r}; accepted: {', '.join(METHODS)}") from None
+    return _lookup(METHODS, name, "method", list(METHODS))
 
 
 # ---- the built-in parts -------------------------------------------------------------------------

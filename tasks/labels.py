@@ -111,9 +111,11 @@ def _own_pairs(ctx: RunContext, round_index: int, request_id: str, requested: se
     """This round's comparisons: the stored ones when a try of this round failed before
     a crash, else new pairs (within ``labels_per_round`` and the run's ``max_labels``)."""
     c, store = ctx.config, ctx.store
+    n, cap = c.labels_each_round(ctx.spec.labels_per_round), c.label_cap(ctx.spec.label_budget)
+    if not n:  # a run that asks none
+        return pd.DataFrame()
     if store.has_unasked(request_id):
         return store.read_unasked(request_id)
-    n, cap = c.labels_each_round(ctx.spec.labels_per_round), c.label_cap(ctx.spec.label_budget)
     if cap:  # only a capped run needs the count of what it asked so far (pending retries included)
         already = sum(len(store.read_request(r)) for r in requested) + sum(p["pairs"] for p in pending.values())
         n = max(0, min(n, cap - already))
@@ -155,7 +157,7 @@ def label_request(ctx: RunContext, round_index: int) -> dict:
     if request_id in requested:  # asked by a try of this round that crashed before its record
         pairs = store.read_request(request_id)
     else:
-        pairs = _own_pairs(ctx, round_index, request_id, requested, pending) if c.labels_each_round(ctx.spec.labels_per_round) else pd.DataFrame()
+        pairs = _own_pairs(ctx, round_index, request_id, requested, pending)
     own_asked = not pairs.empty
     if own_asked:
         asks.append((request_id, pairs))

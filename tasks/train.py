@@ -66,7 +66,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     if len(blocked):  # (without blocked steps, keep_blocked off, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows
-    policy_config = c.policy if c.policy.state_jitter is not None else replace(c.policy, state_jitter=spec.state_jitter)
+    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked])
     metrics["buffer_rows"] = float(len(buf))
