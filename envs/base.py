@@ -242,6 +242,26 @@ class GoalEnv(gym.Env):
     def is_success(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         return self.oracle_distance(states, goals) < self.spec_.success_threshold
 
+    def sample_goal_examples(self, goal: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` states that reach ``goal`` by the env's own success test (VICE's goal
+        examples): the goal's dimensions (``goal_dims``) uniform within
+        ``success_threshold`` of it, the others uniform over the state bounds, kept
+        where ``is_success`` holds."""
+        spec = self.spec_
+        goal = np.asarray(goal, dtype=np.float64)
+        idx = spec.goal_index
+        radius = spec.success_threshold
+        found: list[np.ndarray] = []
+        for _ in range(200):
+            batch = rng.uniform(spec.low, spec.high, size=(max(4 * n, 16), spec.state_dim))
+            batch[:, idx] = goal[idx] + rng.uniform(-radius, radius, size=(len(batch), len(idx)))
+            batch = np.clip(batch, spec.low, spec.high)
+            found.extend(batch[self.is_success(batch, np.broadcast_to(goal, batch.shape))])
+            if len(found) >= n:
+                return np.asarray(found[:n])
+        raise RuntimeError(f"{spec.name}: found {len(found)} of {n} states within the success region of goal "
+                           f"{goal.tolist()}; its success test may not be reachable there")
+
     def _obs(self) -> dict[str, np.ndarray]:
         s = self._get_state().astype(np.float64)
         return {"observation": s.copy(), "achieved_goal": s.copy(), "desired_goal": self._goal.copy()}

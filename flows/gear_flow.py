@@ -3,8 +3,13 @@
 Each round::
 
     collect(r, 0..N-1) --> train_density(r)                             (gear)
-                       --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge)
+                       --> label_request(r) --> harvest_labels(r) --> train_proximity(r)   (gear, huge,
+                                                                                  human-preferences)
+                       --> train_classifier(r)                          (vice)
                        --> train_policy(r) --> evaluate(r) --> publish_policy(r)   (every few rounds)
+
+(an RL baseline's ``train_policy``, a PPO update, waits for its reward model of the
+round: ``train_proximity`` or ``train_classifier``),
                        --> collect(r+1, 0..N-1)        (with collect_ahead, beside round r's training)
 
 One ``collect`` task per collector (robot), each writing shard (r, collector).
@@ -66,6 +71,7 @@ from tasks.preflight import check_run_files
 from tasks.publish import publish_policy
 from tasks.records import record_name
 from tasks.train import train_density, train_policy, train_proximity
+from tasks.train_onpolicy import train_classifier
 
 
 def build_config(env: str, method: str, labeler: str, steps: int, seed: int, overrides: dict | None) -> RunConfig:
@@ -278,7 +284,7 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
     ahead = None
     if c.collect_ahead and 1 <= r < c.n_rounds:
         ahead = submit_collection(ctx, r + 1, wait_for=collected)
-    futures = {"policy": train_policy.submit(ctx, r, wait_for=collected)}
+    futures = {}
     if c.uses_density:
         futures["density"] = train_density.submit(ctx, r, wait_for=collected)
     if c.uses_labels:
@@ -287,6 +293,11 @@ def run_round(ctx: RunContext, r: int, collected: list | None = None) -> tuple[d
         futures["proximity"] = train_proximity.submit(ctx, r, wait_for=[harvested])
         futures["request"] = requested
         futures["harvest"] = harvested
+    if c.reward == "classifier":
+        futures["classifier"] = train_classifier.submit(ctx, r, wait_for=collected)
+    # an RL learner's update scores the round's rollouts with this round's reward model
+    reward_model = {"proximity": "proximity", "classifier": "classifier"}.get(c.reward)
+    futures["policy"] = train_policy.submit(ctx, r, wait_for=collected + ([futures[reward_model]] if reward_model else []))
     metrics: dict[str, float] = collection_metrics([f.result() for f in collected])
     report_phase(ctx.run_id, r, "training")
     outs = {name: fut.result() for name, fut in futures.items()}

@@ -250,6 +250,60 @@ class ExplorationConfig:
                              f"and epsilon in [0, 1]; got {self.random_steps}, {self.action_temperature}, {self.epsilon}")
 
 
+@dataclass(frozen=True)
+class PPOConfig:
+    """The on-policy learner of the RL baselines (``learner=ppo``: Human Preferences,
+    VICE, FBRL): stable-baselines3's PPO, each round one update on the round's own
+    rollouts (collected by the previous round's policy), with SB3's names: lr,
+    n_epochs (passes over the rollouts), batch_size (minibatch), gamma, gae_lambda,
+    clip_range, ent_coef, vf_coef, max_grad_norm. hidden: widths of the actor's and
+    the critic's MLPs (tanh, SB3's MlpPolicy) over the normalised (state, goal)."""
+
+    lr: float = 3e-4
+    n_epochs: int = 10
+    batch_size: int = 64
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self) -> None:
+        _positive("PPOConfig", lr=self.lr, n_epochs=self.n_epochs, batch_size=self.batch_size,
+                  clip_range=self.clip_range, max_grad_norm=self.max_grad_norm)
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"PPOConfig.{name} must be in (0, 1], got {getattr(self, name)!r}")
+        if self.ent_coef < 0 or self.vf_coef < 0:
+            raise ValueError(f"PPOConfig.ent_coef and vf_coef must be >= 0, got {self.ent_coef}, {self.vf_coef}")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"PPOConfig.hidden must be positive widths, got {self.hidden!r}")
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """VICE's success classifier D(s, g) (``reward=classifier``): goal examples as
+    positives, the states the policy visited (the latest rounds') as negatives, the
+    reward log D(s', g). goal_examples: positives per commanded goal, drawn once from
+    the env's goal sampler (``GoalEnv.sample_goal_examples``: the success region of
+    the goal), the same number for every env. epochs: passes over the negatives each
+    round (20, the paper's reward model epochs). negatives: the most recent visited
+    states it trains on. batch_size / lr: balanced minibatches (half positives)."""
+
+    network: NetworkConfig = field(default_factory=lambda: NetworkConfig(hidden=(256, 256), fourier_scale=40))
+    goal_examples: int = 64
+    epochs: int = 20
+    negatives: int = 5000
+    batch_size: int = 128
+    lr: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _positive("ClassifierConfig", goal_examples=self.goal_examples, epochs=self.epochs,
+                  negatives=self.negatives, batch_size=self.batch_size, lr=self.lr)
+
+
 # Fields added after runs were stored, with the value that does what the code did
 # before them: a resumed run keeps its behaviour (a new run gets the dataclass default).
 LEGACY_VALUES: dict[str, dict] = {
@@ -263,7 +317,8 @@ LEGACY_VALUES: dict[str, dict] = {
 class RunConfig:
     """One training run.
 
-    env / method / labeler: what to train, how (gear, huge, gcsl), with which labels.
+    env / method / labeler: what to train, how (a method of ``gear_core.parts.METHODS``:
+        gear, gear-ar, huge, gcsl, human-preferences, vice, fbrl), with which labels.
     steps: env-step budget of the run, all collectors together. seed: seeds every
         generator of the run.
     collectors: robots (or simulated envs) collecting side by side, one learner; each
@@ -327,6 +382,8 @@ class RunConfig:
     proximity: ProximityConfig = field(default_factory=ProximityConfig)
     density: DensityConfig = field(default_factory=DensityConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
 
     def __post_init__(self) -> None:
         parts.method(self.method)  # unknown names: the errors name the accepted ones
@@ -340,6 +397,9 @@ class RunConfig:
             raise ValueError(f"collectors must be an integer from 1 to {MAX_COLLECTORS}, got {self.collectors!r}")
         if not isinstance(self.collect_ahead, bool):
             raise ValueError(f"collect_ahead must be true or false, got {self.collect_ahead!r}")
+        if self.collect_ahead and self.learner == "ppo":
+            raise ValueError(f"collect_ahead=true does not fit method {self.method!r}: its learner (ppo) is "
+                             "on-policy and trains on the rollouts of the policy it updates; accepted: false")
         if self.round_steps <= 0 or self.warmup_steps < 0:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
         if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 0:
@@ -388,6 +448,17 @@ class RunConfig:
     def labels_each_round(self, env_labels_per_round: int) -> int:
         """The comparisons the run asks a round."""
         return env_labels_per_round if self.labels_per_round is None else self.labels_per_round
+
+    @property
+    def learner(self) -> str:
+        """The policy learner (``gear_core.parts.POLICY_LEARNERS``): ``gcsl`` or ``ppo``."""
+        return parts.method(self.method).learner
+
+    @property
+    def reward(self) -> str:
+        """The reward an RL learner optimises (``gear_core.parts.REWARD_MODELS``; ``none``
+        for GCSL)."""
+        return parts.method(self.method).reward
 
     @property
     def uses_density(self) -> bool:
@@ -453,5 +524,11 @@ class RunConfig:
             for key, value in values.items():
                 section.setdefault(key, value)  # a config stored before the field existed: the old behaviour
         expl = ExplorationConfig(**expl)
+        ppo = dict(d.pop("ppo", {}))  # runs stored before the RL baselines: the defaults (unused by them)
+        if "hidden" in ppo:
+            ppo["hidden"] = tuple(ppo["hidden"])
+        clf = dict(d.pop("classifier", {}))
+        if "network" in clf:
+            clf["network"] = net(clf["network"])
         return RunConfig(**d, policy=PolicyConfig(**pol), proximity=ProximityConfig(**prox),
-                         density=dens, exploration=expl)
+                         density=dens, exploration=expl, ppo=PPOConfig(**ppo), classifier=ClassifierConfig(**clf))

@@ -66,15 +66,22 @@ class GoalConditionedMLP(nn.Module):
     def encode(self, x: torch.Tensor, columns: tuple[list[int], list[int]] | None = None) -> torch.Tensor:
         """Normalised x; of ``columns`` (default: a state's) the linear ones as they are
         and the periodic ones as (cos, sin)."""
-        z = (x - self.center) / self.half_range
-        linear, periodic = self._state_cols if columns is None else columns
-        if not periodic and len(linear) == z.shape[-1]:
-            return z
-        angle = math.pi * z[..., periodic]
-        return torch.cat([z[..., linear], torch.cos(angle), torch.sin(angle)], dim=-1)
+        return encode_columns(x, self.center, self.half_range, self._state_cols if columns is None else columns)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([self.encode(states), self.encode(goals, self._goal_cols)], dim=-1))
+
+
+def encode_columns(x: torch.Tensor, center: torch.Tensor, half_range: torch.Tensor,
+                   columns: tuple[list[int], list[int]]) -> torch.Tensor:
+    """x normalised to [-1, 1] by (center, half_range); of ``columns`` (linear,
+    periodic) the linear ones as they are and the periodic ones as (cos, sin)."""
+    z = (x - center) / half_range
+    linear, periodic = columns
+    if not periodic and len(linear) == z.shape[-1]:
+        return z
+    angle = math.pi * z[..., periodic]
+    return torch.cat([z[..., linear], torch.cos(angle), torch.sin(angle)], dim=-1)
 
 
 def _split_columns(columns, periodic: set[int]) -> tuple[list[int], list[int]]:

@@ -12,7 +12,12 @@ A method names one part of each kind:
   reachability is ``from_config`` takes the run's ``density.kind``.
 - **distance model** (``DISTANCE_MODELS``): ``bradley_terry`` (the proximity model
   learnt from comparisons, ``gear_core.proximity``) or ``none``.
-- **policy learner** (``POLICY_LEARNERS``): ``gcsl`` (hindsight relabelling).
+- **policy learner** (``POLICY_LEARNERS``): ``gcsl`` (hindsight relabelling) or ``ppo``
+  (stable-baselines3's PPO on the round's own rollouts, ``gear_core.onpolicy``).
+- **reward** (``REWARD_MODELS``), what a ``ppo`` learner maximises: ``proximity`` (minus
+  the Bradley-Terry distance learnt from the comparisons: Human Preferences),
+  ``classifier`` (VICE's success classifier, ``gear_core.vice``) or ``oracle_distance``
+  (minus the env's oracle distance to the commanded goal: FBRL); ``none`` for ``gcsl``.
 
 A reachability model is any object with
 
@@ -72,6 +77,7 @@ class Method:
     distance: str
     learner: str = "gcsl"
     description: str = ""
+    reward: str = "none"
 
     def reachability_kind(self, density_kind: str) -> str:
         return density_kind if self.reachability == "from_config" else self.reachability
@@ -93,7 +99,12 @@ SUBGOAL_STRATEGIES: dict[str, str] = {
     "proximity_reachable": "the closest among the candidates reachable from the robot's state",
 }
 DISTANCE_MODELS: dict[str, str] = {"none": "no distance model", "bradley_terry": "proximity from comparisons"}
-POLICY_LEARNERS: dict[str, str] = {"gcsl": "goal-conditioned supervised learning with hindsight relabelling"}
+POLICY_LEARNERS: dict[str, str] = {"gcsl": "goal-conditioned supervised learning with hindsight relabelling",
+                                   "ppo": "stable-baselines3's PPO, on-policy, on the round's own rollouts"}
+REWARD_MODELS: dict[str, str] = {"none": "no reward (hindsight relabelling needs none)",
+                                 "proximity": "minus the distance model's d(s', g) (Human Preferences)",
+                                 "classifier": "log D(s', g) of a success classifier (VICE)",
+                                 "oracle_distance": "minus the env's oracle distance to the goal (FBRL)"}
 
 
 def register_reachability(part: ReachabilityPart) -> ReachabilityPart:
@@ -119,7 +130,8 @@ def register_method(method: Method) -> Method:
     """Adds (or replaces) a named method; every part it names must be known."""
     for what, value, known in (("sub-goal strategy", method.subgoals, SUBGOAL_STRATEGIES),
                                ("distance model", method.distance, DISTANCE_MODELS),
-                               ("policy learner", method.learner, POLICY_LEARNERS)):
+                               ("policy learner", method.learner, POLICY_LEARNERS),
+                               ("reward", method.reward, REWARD_MODELS)):
         if value not in known:
             raise ValueError(f"method {method.name!r}: unknown {what} {value!r}; accepted: {', '.join(known)}")
     if method.reachability not in ("none", "from_config"):
@@ -129,6 +141,11 @@ def register_method(method: Method) -> Method:
                          f"model and only it uses one (got reachability={method.reachability!r})")
     if method.subgoals != "task_goal" and not method.uses_labels:
         raise ValueError(f"method {method.name!r}: the sub-goal strategy {method.subgoals!r} needs a distance model")
+    if (method.learner == "ppo") == (method.reward == "none"):
+        raise ValueError(f"method {method.name!r}: the learner 'ppo' needs a reward and only it uses one "
+                         f"(got learner={method.learner!r}, reward={method.reward!r})")
+    if method.reward == "proximity" and method.distance != "bradley_terry":
+        raise ValueError(f"method {method.name!r}: the reward 'proximity' needs the distance model 'bradley_terry'")
     METHODS[method.name] = method
     return method
 
@@ -205,3 +222,10 @@ register_method(Method("gear-ar", "proximity_reachable", "autoregressive", "brad
                        description="GEAR with the autoregressive density (the paper's Kitchen variant)"))
 register_method(Method("huge", "proximity", "none", "bradley_terry", description="HuGE: proximity only"))
 register_method(Method("gcsl", "task_goal", "none", "none", description="GCSL: the task goal commanded directly"))
+register_method(Method("human-preferences", "task_goal", "none", "bradley_terry", learner="ppo", reward="proximity",
+                       description="Human Preferences (Christiano et al. 2017): PPO on minus the distance model "
+                                   "learnt from the same comparisons"))
+register_method(Method("vice", "task_goal", "none", "none", learner="ppo", reward="classifier",
+                       description="VICE: PPO on a success classifier's log D(s, g), goal examples as positives"))
+register_method(Method("fbrl", "task_goal", "none", "none", learner="ppo", reward="oracle_distance",
+                       description="FBRL: forward-backward PPO on the env's dense reward (minus the oracle distance)"))

@@ -28,15 +28,20 @@ class GoalPolicy(nn.Module):
         sampled from softmax(logits / temperature) with ``rng``."""
         s = np.atleast_2d(states)
         g = np.atleast_2d(goals)
-        logits = self.logits(as_tensor(s), as_tensor(g)).numpy().astype(np.float64)
-        if temperature <= 0:
-            return logits.argmax(axis=-1)
-        z = logits / temperature
-        z -= z.max(axis=-1, keepdims=True)
-        p = np.exp(z)
-        p /= p.sum(axis=-1, keepdims=True)
-        u = rng.random((len(p), 1))
-        return np.minimum((p.cumsum(axis=-1) < u).sum(axis=-1), self.n_actions - 1)
+        return sample_actions(self.logits(as_tensor(s), as_tensor(g)).numpy().astype(np.float64), rng, temperature)
+
+
+def sample_actions(logits: np.ndarray, rng: np.random.Generator, temperature: float) -> np.ndarray:
+    """The most likely action of each row of ``logits`` at temperature 0, else one
+    drawn from softmax(logits / temperature) with ``rng``."""
+    if temperature <= 0:
+        return logits.argmax(axis=-1)
+    z = logits / temperature
+    z = z - z.max(axis=-1, keepdims=True)
+    p = np.exp(z)
+    p /= p.sum(axis=-1, keepdims=True)
+    u = rng.random((len(p), 1))
+    return np.minimum((p.cumsum(axis=-1) < u).sum(axis=-1), logits.shape[-1] - 1)
 
 
 def relabel_loss(logits: torch.Tensor, actions: torch.Tensor, steps_ahead: np.ndarray, discount: float) -> torch.Tensor:

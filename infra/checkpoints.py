@@ -13,11 +13,13 @@ import numpy as np
 import torch
 
 from envs import env_spec
-from gear_core.config import NetworkConfig, PolicyConfig, ProximityConfig
+from gear_core.config import ClassifierConfig, NetworkConfig, PolicyConfig, PPOConfig, ProximityConfig
 from gear_core.density import TabularDensity
+from gear_core.onpolicy import PPOGoalPolicy
 from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy
 from gear_core.proximity import ProximityModel
+from gear_core.vice import SuccessClassifier
 from infra.shards import ShardKey
 
 
@@ -55,22 +57,52 @@ def _load_weights(model: torch.nn.Module, weights: dict, ck: dict) -> None:
                          f"{str(exc).splitlines()[-1].strip()}") from exc
 
 
-def policy_to_bytes(policy: GoalPolicy, optimizer, env_name: str, config: PolicyConfig, seed: int,
+def policy_to_bytes(policy: GoalPolicy | PPOGoalPolicy, optimizer, env_name: str, config: PolicyConfig, seed: int,
                     ema: GoalPolicy | None = None) -> bytes:
+    """A policy checkpoint; a PPO policy (``learner=ppo``) is written by ``ppo_policy_to_bytes``
+    (``optimizer``: its optimiser's state dict, or None)."""
+    if isinstance(policy, PPOGoalPolicy):
+        return ppo_policy_to_bytes(policy, optimizer, env_name, seed)
     return _to_bytes({"kind": "policy", "env": env_name, "network": _net_dict(config.network, policy), "seed": seed,
                       "model": policy.state_dict(), "ema": ema.state_dict() if ema is not None else None,
                       "optimizer": optimizer.state_dict() if optimizer else None})
 
 
-def policy_from_bytes(data: bytes, config: PolicyConfig | None = None, weights: str = "acting") -> tuple[GoalPolicy, dict]:
+def ppo_policy_to_bytes(policy: PPOGoalPolicy, optimizer_state: dict | None, env_name: str, seed: int) -> bytes:
+    """The PPO policy's weights (SB3's actor-critic state dict), its optimiser's state and
+    its config: no pickled SB3 object, so it loads with ``weights_only=True``."""
+    config = {k: (list(v) if isinstance(v, tuple) else v) for k, v in policy.config.__dict__.items()}
+    return _to_bytes({"kind": "policy", "learner": "ppo", "env": env_name, "seed": seed, "ppo": config,
+                      "layout": {k: list(v) for k, v in policy.layout.items()}, "model": policy.state_dict(),
+                      "optimizer": optimizer_state})
+
+
+def _ppo_policy(ck: dict) -> PPOGoalPolicy:
+    spec = env_spec(ck["env"])
+    cfg = dict(ck["ppo"], hidden=tuple(ck["ppo"]["hidden"]))
+    layout = {k: tuple(v) for k, v in ck["layout"].items()}
+    policy = PPOGoalPolicy(spec.low, spec.high, spec.n_actions, PPOConfig(**cfg), int(ck["seed"]), **layout)
+    try:
+        policy.load_state_dict(ck["model"])
+    except RuntimeError as exc:
+        raise ValueError(f"a PPO policy checkpoint of env {ck['env']!r} does not fit the network this code builds: "
+                         f"{str(exc).splitlines()[-1].strip()}") from exc
+    return policy
+
+
+def policy_from_bytes(data: bytes, config: PolicyConfig | None = None,
+                      weights: str = "acting") -> tuple[GoalPolicy | PPOGoalPolicy, dict]:
     """(policy, raw checkpoint dict). The network shape comes from the checkpoint.
     ``weights="acting"`` gives the policy that acts (the moving average when the
-    checkpoint has one), ``"trained"`` the optimiser's weights."""
+    checkpoint has one), ``"trained"`` the optimiser's weights. A PPO checkpoint
+    (``learner: ppo``) gives a ``PPOGoalPolicy`` (one set of weights)."""
     if weights not in ("acting", "trained"):
         raise ValueError(f"weights must be 'acting' or 'trained', got {weights!r}")
     ck = _from_bytes(data)
     if ck.get("kind") != "policy":
         raise ValueError(f"not a policy checkpoint (kind={ck.get('kind')!r})")
+    if ck.get("learner") == "ppo":
+        return _ppo_policy(ck), ck
     spec = env_spec(ck["env"])
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     cfg = PolicyConfig(network=net) if config is None else config
@@ -93,6 +125,23 @@ def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
     spec = env_spec(ck["env"])
     net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
     model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]), **_layout(ck))
+    _load_weights(model, ck["model"], ck)
+    model.eval()
+    return model, ck
+
+
+def classifier_to_bytes(model: SuccessClassifier, optimizer, env_name: str, config: ClassifierConfig, seed: int) -> bytes:
+    return _to_bytes({"kind": "classifier", "env": env_name, "network": _net_dict(config.network, model), "seed": seed,
+                      "model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer else None})
+
+
+def classifier_from_bytes(data: bytes) -> tuple[SuccessClassifier, dict]:
+    ck = _from_bytes(data)
+    if ck.get("kind") != "classifier":
+        raise ValueError(f"not a success classifier checkpoint (kind={ck.get('kind')!r})")
+    spec = env_spec(ck["env"])
+    net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
+    model = SuccessClassifier(spec.low, spec.high, ClassifierConfig(network=net), int(ck["seed"]), **_layout(ck))
     _load_weights(model, ck["model"], ck)
     model.eval()
     return model, ck

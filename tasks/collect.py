@@ -11,6 +11,7 @@ from prefect.cache_policies import NO_CACHE
 
 from gear_core.relabel import remove_stationary
 from gear_core.exploration import ExplorationStats, ExplorerCarry, demonstrate, explore
+from gear_core.onpolicy import rollout
 from infra.corruption import never_retry_corruption
 from infra.crash_points import crash_point
 from infra.progress import step_reporter
@@ -78,12 +79,14 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
     else:
         acted_with = round_index - 1 if policy_round is None else policy_round
         policy = load_latest_policy(ctx, upto_round=acted_with)
-        proximity = load_latest_proximity(ctx, upto_round=acted_with) if c.uses_labels else None
-        density = load_latest_density(ctx, upto_round=acted_with) if c.uses_density else None
-        buf = load_buffer(store, spec.state_dim, upto_round=acted_with, keep_demos=c.demos > 0)
-        # sub-goal candidates: the states reached; a step that did not move (kept for the
-        # policy's blocked-move term) would only count its state twice
-        candidates = buf.next_states[remove_stationary(buf.states, buf.next_states)]
+        proximity = density = candidates = None
+        if c.learner == "gcsl":  # (a ppo learner commands the task goal and needs no candidates)
+            proximity = load_latest_proximity(ctx, upto_round=acted_with) if c.uses_labels else None
+            density = load_latest_density(ctx, upto_round=acted_with) if c.uses_density else None
+            buf = load_buffer(store, spec.state_dim, upto_round=acted_with, keep_demos=c.demos > 0)
+            # sub-goal candidates: the states reached; a step that did not move (kept for the
+            # policy's blocked-move term) would only count its state twice
+            candidates = buf.next_states[remove_stationary(buf.states, buf.next_states)]
     demo, demo_metrics = None, {}
     if round_index == 0 and c.demos:
         demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)
@@ -97,9 +100,13 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
     base = c.steps_through_round(round_index - 1) if round_index > 0 else 0
     on_step = step_reporter(ctx.run_id, round_index, collector, base)
     done_before = c.collector_steps(round_index, collector) - n  # the demos' steps
-    out, carry, stats = explore(env, n, c.subgoal_strategy, policy, proximity, density, c.density.threshold, candidates,
-                                c.exploration, rng, carry,
-                                on_step=(lambda k: on_step(done_before + k)) if on_step else None)
+    progress = (lambda k: on_step(done_before + k)) if on_step else None
+    if policy is not None and c.learner == "ppo":  # the policy's own rollouts, every step stored
+        out, carry, stats = rollout(env, n, policy, rng, carry, c.exploration.episode_length or spec.episode_length,
+                                    on_step=progress)
+    else:
+        out, carry, stats = explore(env, n, c.subgoal_strategy, policy, proximity, density, c.density.threshold,
+                                    candidates, c.exploration, rng, carry, on_step=progress)
     if demo is not None:
         out = {k: np.concatenate([demo[k], out[k]]) for k in out}
     seconds = time.perf_counter() - started

@@ -54,7 +54,7 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
                                    env_steps=int(env_steps), temperature=float(ctx.config.eval_temperature))
     if log_artifacts:
         client = ctx.mlflow
-        for kind in ("policy", "proximity", "density"):
+        for kind in ("policy", "proximity", "density", "classifier"):
             found = latest_key(ctx, kind, upto_round=round_index)
             if found is not None:
                 log_bytes(client, ctx.mlflow_run_id, ctx.store.store.get_bytes(found[1]), "checkpoints",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from infra.checkpoints import density_from_bytes, policy_from_bytes, proximity_from_bytes
+from infra.checkpoints import classifier_from_bytes, density_from_bytes, policy_from_bytes, proximity_from_bytes
 from infra.corruption import CorruptFileError, move_aside_hint
 from tasks.context import RunContext
 
@@ -57,6 +57,14 @@ def load_latest_proximity(ctx: RunContext, upto_round: int | None = None, with_c
     if found is None:
         return (None, None) if with_checkpoint else None
     model, ck = decode_checkpoint(ctx, found[1], proximity_from_bytes)
+    return (model, ck) if with_checkpoint else model
+
+
+def load_latest_classifier(ctx: RunContext, upto_round: int | None = None, with_checkpoint: bool = False):
+    found = latest_key(ctx, "classifier", upto_round)
+    if found is None:
+        return (None, None) if with_checkpoint else None
+    model, ck = decode_checkpoint(ctx, found[1], classifier_from_bytes)
     return (model, ck) if with_checkpoint else model
 
 

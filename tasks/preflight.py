@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 
 from tasks.context import RunContext
-from tasks.models import load_latest_density, load_latest_policy, load_latest_proximity
+from tasks.models import load_latest_classifier, load_latest_density, load_latest_policy, load_latest_proximity
 
 _RECORD_ROUND_RE = re.compile(r"-(\d{6})(?:-c\d+)?\.json$")
 
@@ -34,3 +34,5 @@ def check_run_files(ctx: RunContext, completed_rounds: int) -> None:
         load_latest_proximity(ctx)
     if c.uses_density:
         load_latest_density(ctx)
+    if c.reward == "classifier":
+        load_latest_classifier(ctx)

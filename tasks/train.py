@@ -44,6 +44,10 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     key, record = store.checkpoint_key("policy", round_index), record_name("train_policy", round_index)
     if store.store.exists(key):
         return {"skipped": True, "metrics": recorded_metrics(store, record)}
+    if c.learner == "ppo":  # the RL baselines' on-policy update (tasks.train_onpolicy)
+        from tasks.train_onpolicy import train_ppo_policy
+
+        return train_ppo_policy(ctx, round_index)
     started = time.perf_counter()
     configure_torch()
     spec = ctx.spec

@@ -311,6 +311,20 @@ def test_resuming_with_another_method_is_refused_and_keeps_the_data(tiny_run, ca
     assert sorted(glob.glob(os.path.join(data_dir, "runs/tiny/**/*"), recursive=True)) == before
 
 
+def answer_like_the_oracle(queue, n: int, annotator: str) -> None:
+    """``annotator`` answers ``n`` of the page's questions on Four Rooms as the oracle would."""
+    env = __import__("envs").make_env("four_rooms")
+    for _ in range(n):
+        lease = queue.next(annotator)
+        row = queue._pairs[[p for p in queue._order if queue._pairs[p]["goal_key"] == lease["goal_key"]
+                            and lease["left_key"] in (queue._pairs[p]["i_key"], queue._pairs[p]["j_key"])][0]]
+        left_is_i = lease["left_key"] == row["i_key"]
+        d_i = env.oracle_distance(np.asarray(row["s_i"]), np.asarray(row["goal"]))
+        d_j = env.oracle_distance(np.asarray(row["s_j"]), np.asarray(row["goal"]))
+        closer_left = (d_i < d_j) == left_is_i
+        assert queue.answer(lease["lease_id"], "left" if closer_left else "right", annotator) == "ok"
+
+
 def test_web_labels_arrive_asynchronously_and_never_block_the_run(prefect_harness, tmp_path):
     """Nobody answers during the first rounds: the run goes on. Answers given later,
     between two invocations, are used by the next train_proximity."""
@@ -326,16 +340,7 @@ def test_web_labels_arrive_asynchronously_and_never_block_the_run(prefect_harnes
     run = RunStore(LocalBlobStore(data_dir), "web-run")
     queue = LabelQueue(run)
     assert queue.waiting() == 2 * 40  # two rounds of requests queued for the page
-    env = __import__("envs").make_env("four_rooms")
-    for _ in range(25):  # a person answers 25 of them, like the oracle would
-        lease = queue.next("alice")
-        row = queue._pairs[[p for p in queue._order if queue._pairs[p]["goal_key"] == lease["goal_key"]
-                            and lease["left_key"] in (queue._pairs[p]["i_key"], queue._pairs[p]["j_key"])][0]]
-        left_is_i = lease["left_key"] == row["i_key"]
-        d_i = env.oracle_distance(np.asarray(row["s_i"]), np.asarray(row["goal"]))
-        d_j = env.oracle_distance(np.asarray(row["s_j"]), np.asarray(row["goal"]))
-        closer_left = (d_i < d_j) == left_is_i
-        assert queue.answer(lease["lease_id"], "left" if closer_left else "right", "alice") == "ok"
+    answer_like_the_oracle(queue, 25, "alice")  # a person answers 25 of them, like the oracle would
     second = gear_run_flow(steps=1200, seed=2, labeler="web", data_dir=data_dir, run_id="web-run", overrides=_overrides())
     assert second["mlflow_run_id"] == first["mlflow_run_id"] and second["labels_used"] == 25
     hist = client.get_metric_history(second["mlflow_run_id"], "proximity_labels")
