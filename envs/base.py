@@ -60,6 +60,8 @@ class EnvSpec:
         ``labels_per_round`` to the env.
     state_jitter: the policy's ``state_jitter`` when the config leaves it to the env
         (state units, every dimension; 0: none).
+    density_kind: the reachability model of ``gear`` when the config does not set
+        ``density.kind`` (the paper: tabular, autoregressive on Kitchen).
     """
 
     name: str
@@ -83,6 +85,7 @@ class EnvSpec:
     label_budget: int = 0
     labels_per_round: int = 100
     state_jitter: float = 0.0
+    density_kind: str = "tabular"
 
     def __post_init__(self) -> None:
         d = len(self.state_low)

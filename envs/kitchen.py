@@ -106,6 +106,7 @@ KITCHEN_SPEC = EnvSpec(
     success_threshold=0.15,
     stop_threshold=0.05,
     density_bins=(14, 8, 7, 10),
+    density_kind="autoregressive",  # the paper's Kitchen variant (issue 10)
     forward_goal=(*OPEN_EE, OPEN_ANGLE),
     backward_goal=(*START_EE, 0.0),
     action_names=ACTION_NAMES,

@@ -83,7 +83,10 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     if env not in available_envs():
         raise ValueError(f"unknown env {env!r}; accepted: {', '.join(available_envs())}")
     config = apply_overrides(RunConfig(env=env, method=method, labeler=labeler, steps=steps, seed=seed), overrides)
-    state_dim = env_spec(env).state_dim
+    spec = env_spec(env)
+    if not any(k == "density.kind" or k == "density" for k in (overrides or {})) and spec.density_kind != config.density.kind:
+        config = replace(config, density=replace(config.density, kind=spec.density_kind))  # the env's choice
+    state_dim = spec.state_dim
     if config.demos and not has_teleop(env):
         raise ValueError(f"demos={config.demos}: env {env!r} has no teleoperation script; "
                          f"envs that take demos: {', '.join(teleop_envs()) or 'none'}")

@@ -194,9 +194,16 @@ def _at_step(history: list[tuple[int, float]], step: int | None) -> float:
     return next((v for s, v in history if s == step), float("nan"))
 
 
+def _mean_of(history: list[tuple[int, float]]) -> float:
+    values = [v for _, v in history if v == v]
+    return float(sum(values) / len(values)) if values else float("nan")
+
+
 def read_run_result(client, spec: SweepRunSpec, mlflow_run_id: str, ran: bool) -> dict:
     """The table row and the success curve of one run, read from MLflow. Wall time is
-    the run's rounds, summed (``time_round_s``, over every invocation that trained it)."""
+    the run's rounds, summed (``time_round_s``, over every invocation that trained it);
+    ``subgoals_reached``: the share of commanded sub-goals the robot reached
+    (``fraction_subgoals_reached``), averaged over the rounds.""" 
     curve = _history(client, mlflow_run_id, "eval_success_rate")
     greedy = _history(client, mlflow_run_id, "eval_greedy_success_rate")
     metrics = client.get_run(mlflow_run_id).data.metrics
@@ -206,6 +213,7 @@ def read_run_result(client, spec: SweepRunSpec, mlflow_run_id: str, ran: bool) -
                                               curve[-1][0] if curve else None) for end in ("low", "high")},
            "best_success": max(v for _, v in curve) if curve else float("nan"),
            "final_greedy_success": greedy[-1][1] if greedy else float("nan"),
+           "subgoals_reached": _mean_of(_history(client, mlflow_run_id, "fraction_subgoals_reached")),
            "labels": int(metrics.get("labels_total", 0)),
            "env_steps": int(metrics.get("env_steps", 0)),
            "wall_s": sum(v for _, v in _history(client, mlflow_run_id, "time_round_s")),

@@ -5,7 +5,9 @@ Pure reporting: rows and curves in, text and PNG out; nothing here runs or track
 A row is one run of the sweep (``ROW_FIELDS``): its env, method and seed, the success
 rate from rho_0 at its last checkpoint (``final_success``, with its 95% Wilson interval
 ``final_success_low`` .. ``final_success_high``) and at its best one,
-the greedy success at the last checkpoint, labels used, env steps, wall time, the
+the greedy success at the last checkpoint, the share of commanded sub-goals reached
+(``subgoals_reached``, the mean over rounds; for a method that commands the task goal
+itself, the share of episodes that reached it), labels used, env steps, wall time, the
 run's id and its MLflow run id, and whether this invocation of the sweep trained it
 (``ran``) or found it finished. A curve is a run's ``eval_success_rate`` as
 ``[(env steps, value), ...]``.
@@ -22,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROW_FIELDS = ("env", "method", "seed", "final_success", "final_success_low", "final_success_high", "best_success", "final_greedy_success", "labels",
-              "env_steps", "wall_s", "run_id", "mlflow_run_id", "ran")
+ROW_FIELDS = ("env", "method", "seed", "final_success", "final_success_low", "final_success_high", "best_success",
+              "final_greedy_success", "subgoals_reached", "labels", "env_steps", "wall_s", "run_id", "mlflow_run_id",
+              "ran")
 AGGREGATE_FIELDS = ("env", "method", "seeds", "mean_final_success", "mean_best_success", "final_success_per_seed",
-                    "mean_labels")
+                    "mean_subgoals_reached", "mean_labels")
 
 Curve = Sequence[tuple[float, float]]
 
@@ -52,20 +55,21 @@ def aggregate_rows(rows: list[dict]) -> list[dict]:
                     "mean_final_success": _mean([r["final_success"] for r in group]),
                     "mean_best_success": _mean([r["best_success"] for r in group]),
                     "final_success_per_seed": [r["final_success"] for r in group],
+                    "mean_subgoals_reached": _mean([r.get("subgoals_reached", float("nan")) for r in group]),
                     "mean_labels": _mean([float(r["labels"]) for r in group])})
     return out
 
 
 def aggregate_table_markdown(rows: list[dict]) -> str:
     """The table per (env, method): mean final success, the finals per seed, mean best
-    success, mean labels."""
-    lines = ["| env | method | seeds | final success (mean) | final per seed | best success (mean) | labels (mean) |",
-             "|---|---|---|---|---|---|---|"]
+    success, mean share of sub-goals reached, mean labels."""
+    lines = ["| env | method | seeds | final success (mean) | final per seed | best success (mean) "
+             "| sub-goals reached (mean) | labels (mean) |", "|---|---|---|---|---|---|---|---|"]
     for a in aggregate_rows(rows):
         per_seed = ", ".join(_fmt(v) for v in a["final_success_per_seed"])
         lines.append(f"| {a['env']} | {a['method']} | {', '.join(map(str, a['seeds']))} | "
                      f"{_fmt(a['mean_final_success'])} | {per_seed} | {_fmt(a['mean_best_success'])} | "
-                     f"{_fmt(a['mean_labels'], 0)} |")
+                     f"{_fmt(a['mean_subgoals_reached'])} | {_fmt(a['mean_labels'], 0)} |")
     return "\n".join(lines) + "\n"
 
 
