@@ -72,6 +72,26 @@ class GoalConditionedMLP(nn.Module):
         return self.net(torch.cat([self.encode(states), self.encode(goals, self._goal_cols)], dim=-1))
 
 
+class GoalConditionedScalar(nn.Module):
+    """One number per (state, goal) from a ``GoalConditionedMLP`` (the proximity model's
+    distance, the success classifier's logit)."""
+
+    def __init__(self, state_low, state_high, network: NetworkConfig, seed: int,
+                 periodic_dims: tuple[int, ...] = (), goal_dims: tuple[int, ...] = ()) -> None:
+        super().__init__()
+        self.model = GoalConditionedMLP(state_low, state_high, 1, network, seed, periodic_dims, goal_dims)
+
+    def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return self.model(states, goals).squeeze(-1)
+
+    @torch.no_grad()
+    def scores(self, states: np.ndarray, goals: np.ndarray) -> torch.Tensor:
+        """The model's number for a batch of states (goals broadcast against them)."""
+        s = np.atleast_2d(states)
+        g = np.broadcast_to(np.asarray(goals, dtype=np.float64), s.shape)
+        return self(as_tensor(s), as_tensor(np.ascontiguousarray(g)))
+
+
 def encode_columns(x: torch.Tensor, center: torch.Tensor, half_range: torch.Tensor,
                    columns: tuple[list[int], list[int]]) -> torch.Tensor:
     """x normalised to [-1, 1] by (center, half_range); of ``columns`` (linear,

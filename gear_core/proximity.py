@@ -16,24 +16,17 @@ import torch
 from torch import nn
 
 from gear_core.config import ProximityConfig
-from gear_core.networks import GoalConditionedMLP, as_tensor
+from gear_core.networks import GoalConditionedScalar, as_tensor
 
 
-class ProximityModel(nn.Module):
+class ProximityModel(GoalConditionedScalar):
     def __init__(self, state_low, state_high, config: ProximityConfig, seed: int,
                  periodic_dims: tuple[int, ...] = (), goal_dims: tuple[int, ...] = ()) -> None:
-        super().__init__()
-        self.model = GoalConditionedMLP(state_low, state_high, 1, config.network, seed, periodic_dims, goal_dims)
+        super().__init__(state_low, state_high, config.network, seed, periodic_dims, goal_dims)
 
-    def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        return self.model(states, goals).squeeze(-1)
-
-    @torch.no_grad()
     def distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """d_phi for a batch (goals broadcast against states)."""
-        s = np.atleast_2d(states)
-        g = np.broadcast_to(np.asarray(goals, dtype=np.float64), s.shape)
-        return self(as_tensor(s), as_tensor(np.ascontiguousarray(g))).numpy().astype(np.float64)
+        return self.scores(states, goals).numpy().astype(np.float64)
 
 
 def bradley_terry_prob(d_i: torch.Tensor, d_j: torch.Tensor) -> torch.Tensor:

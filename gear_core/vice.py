@@ -15,27 +15,21 @@ import torch
 from torch import nn
 
 from gear_core.config import ClassifierConfig
-from gear_core.networks import GoalConditionedMLP, as_tensor
+from gear_core.networks import GoalConditionedScalar, as_tensor
 
 MIN_LOG_D = -10.0  # the reward's floor: log D of a state the classifier is sure is no goal
 
 
-class SuccessClassifier(nn.Module):
+class SuccessClassifier(GoalConditionedScalar):
+    """D(s, g) as its logit (``forward``)."""
+
     def __init__(self, state_low, state_high, config: ClassifierConfig, seed: int,
                  periodic_dims: tuple[int, ...] = (), goal_dims: tuple[int, ...] = ()) -> None:
-        super().__init__()
-        self.model = GoalConditionedMLP(state_low, state_high, 1, config.network, seed, periodic_dims, goal_dims)
+        super().__init__(state_low, state_high, config.network, seed, periodic_dims, goal_dims)
 
-    def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        """The logit of D(s, g)."""
-        return self.model(states, goals).squeeze(-1)
-
-    @torch.no_grad()
     def log_success(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """log D(s, g) for a batch (goals broadcast against states), floored at MIN_LOG_D."""
-        s = np.atleast_2d(states)
-        g = np.broadcast_to(np.asarray(goals, dtype=np.float64), s.shape)
-        logit = self(as_tensor(s), as_tensor(np.ascontiguousarray(g)))
+        logit = self.scores(states, goals)
         return nn.functional.logsigmoid(logit).clamp(min=MIN_LOG_D).numpy().astype(np.float64)
 
 

@@ -113,38 +113,40 @@ def policy_from_bytes(data: bytes, config: PolicyConfig | None = None,
     return policy, ck
 
 
-def proximity_to_bytes(model: ProximityModel, optimizer, env_name: str, config: ProximityConfig, seed: int) -> bytes:
-    return _to_bytes({"kind": "proximity", "env": env_name, "network": _net_dict(config.network, model), "seed": seed,
+def _scalar_to_bytes(kind: str, model, optimizer, env_name: str, network: NetworkConfig, seed: int) -> bytes:
+    return _to_bytes({"kind": kind, "env": env_name, "network": _net_dict(network, model), "seed": seed,
                       "model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer else None})
+
+
+def _scalar_from_bytes(data: bytes, kind: str, what: str, build) -> tuple[object, dict]:
+    """A goal-conditioned scalar model (``build(spec, network, seed, layout)``) and its
+    raw checkpoint, refused unless the checkpoint's ``kind`` is ``kind``."""
+    ck = _from_bytes(data)
+    if ck.get("kind") != kind:
+        raise ValueError(f"not a {what} checkpoint (kind={ck.get('kind')!r})")
+    net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
+    model = build(env_spec(ck["env"]), net, int(ck["seed"]), _layout(ck))
+    _load_weights(model, ck["model"], ck)
+    model.eval()
+    return model, ck
+
+
+def proximity_to_bytes(model: ProximityModel, optimizer, env_name: str, config: ProximityConfig, seed: int) -> bytes:
+    return _scalar_to_bytes("proximity", model, optimizer, env_name, config.network, seed)
 
 
 def proximity_from_bytes(data: bytes) -> tuple[ProximityModel, dict]:
-    ck = _from_bytes(data)
-    if ck.get("kind") != "proximity":
-        raise ValueError(f"not a proximity checkpoint (kind={ck.get('kind')!r})")
-    spec = env_spec(ck["env"])
-    net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
-    model = ProximityModel(spec.low, spec.high, ProximityConfig(network=net), int(ck["seed"]), **_layout(ck))
-    _load_weights(model, ck["model"], ck)
-    model.eval()
-    return model, ck
+    return _scalar_from_bytes(data, "proximity", "proximity", lambda spec, net, seed, layout: ProximityModel(
+        spec.low, spec.high, ProximityConfig(network=net), seed, **layout))
 
 
 def classifier_to_bytes(model: SuccessClassifier, optimizer, env_name: str, config: ClassifierConfig, seed: int) -> bytes:
-    return _to_bytes({"kind": "classifier", "env": env_name, "network": _net_dict(config.network, model), "seed": seed,
-                      "model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer else None})
+    return _scalar_to_bytes("classifier", model, optimizer, env_name, config.network, seed)
 
 
 def classifier_from_bytes(data: bytes) -> tuple[SuccessClassifier, dict]:
-    ck = _from_bytes(data)
-    if ck.get("kind") != "classifier":
-        raise ValueError(f"not a success classifier checkpoint (kind={ck.get('kind')!r})")
-    spec = env_spec(ck["env"])
-    net = NetworkConfig(hidden=tuple(ck["network"]["hidden"]), fourier_scale=ck["network"]["fourier_scale"])
-    model = SuccessClassifier(spec.low, spec.high, ClassifierConfig(network=net), int(ck["seed"]), **_layout(ck))
-    _load_weights(model, ck["model"], ck)
-    model.eval()
-    return model, ck
+    return _scalar_from_bytes(data, "classifier", "success classifier", lambda spec, net, seed, layout: SuccessClassifier(
+        spec.low, spec.high, ClassifierConfig(network=net), seed, **layout))
 
 
 def density_to_bytes(density, counted_shards: list[ShardKey], part: str = "tabular") -> bytes:
