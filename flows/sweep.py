@@ -107,10 +107,13 @@ def _positive_steps(what: str, value) -> int:
 
 
 def plan_sweep(envs: list[str], methods: list[str], seeds: list[int], steps: int, data_dir: str, name: str,
-               overrides: dict | None, steps_per_env: dict[str, int] | None) -> list[SweepRunSpec]:
+               overrides: dict | None, steps_per_env: dict[str, int] | None,
+               overrides_per_env: dict[str, dict] | None = None) -> list[SweepRunSpec]:
     """The sweep's runs, every (env, method) checked with ``build_config`` first; raises
-    ValueError naming the first bad value. Touches nothing (``prepare_sweep`` resolves
-    the data dir, the flow fills in the tracking URI)."""
+    ValueError naming the first bad value. ``overrides_per_env`` adds (or replaces) an
+    env's own overrides over ``overrides`` (e.g. the pusher's teleoperated demos).
+    Touches nothing (``prepare_sweep`` resolves the data dir, the flow fills in the
+    tracking URI)."""
     from flows.gear_flow import build_config
 
     if not isinstance(name, str) or not _NAME_RE.match(name):
@@ -127,11 +130,17 @@ def plan_sweep(envs: list[str], methods: list[str], seeds: list[int], steps: int
         _positive_steps(f"steps for env {env!r}:", env_steps)
     if overrides is not None and not isinstance(overrides, dict):
         raise ValueError(f"overrides must be a dict of config fields, got {overrides!r}")
-    overrides = dict(overrides or {})
+    overrides_per_env = dict(overrides_per_env or {})
+    for env, extra in overrides_per_env.items():
+        if env not in envs:
+            raise ValueError(f"overrides per env name {env!r}, which is not one of the sweep's envs ({', '.join(envs)})")
+        if not isinstance(extra, dict):
+            raise ValueError(f"the overrides of env {env!r} must be a dict of config fields, got {extra!r}")
     specs = []
     for env in envs:
+        env_overrides = {**(overrides or {}), **overrides_per_env.get(env, {})}
         for method in methods:
-            build_config(env, method, SWEEP_LABELER, steps_per_env.get(env, steps), seeds[0], overrides)
+            build_config(env, method, SWEEP_LABELER, steps_per_env.get(env, steps), seeds[0], env_overrides)
             for seed in seeds:
                 run_id = sweep_run_id(name, env, method, seed)
                 if len(run_id) > _RUN_ID_MAX:
@@ -139,7 +148,7 @@ def plan_sweep(envs: list[str], methods: list[str], seeds: list[int], steps: int
                                      f"{_RUN_ID_MAX} characters")
                 specs.append(SweepRunSpec(sweep=name, env=env, method=method, seed=seed,
                                           steps=steps_per_env.get(env, steps), data_dir=data_dir, tracking_uri=None,
-                                          overrides=overrides, run_id=run_id))
+                                          overrides=env_overrides, run_id=run_id))
     return specs
 
 
@@ -168,11 +177,12 @@ def check_stored_runs(specs: list[SweepRunSpec]) -> None:
 
 
 def prepare_sweep(envs: list[str], methods: list[str], seeds: list[int], steps: int, data_dir: str, name: str,
-                  overrides: dict | None, steps_per_env: dict[str, int] | None) -> tuple[BlobStore, list[SweepRunSpec]]:
+                  overrides: dict | None, steps_per_env: dict[str, int] | None,
+                  overrides_per_env: dict[str, dict] | None = None) -> tuple[BlobStore, list[SweepRunSpec]]:
     """Every check before a sweep's work (``plan_sweep``, then the data dir, then
     ``check_stored_runs``); returns the data dir's store and the runs, their data dir
     made absolute (a folder resolved on this machine) for whichever worker takes them."""
-    specs = plan_sweep(envs, methods, seeds, steps, data_dir, name, overrides, steps_per_env)
+    specs = plan_sweep(envs, methods, seeds, steps, data_dir, name, overrides, steps_per_env, overrides_per_env)
     store = open_store(data_dir)
     location = data_dir if str(data_dir).startswith("s3://") else store.url
     specs = [replace(s, data_dir=location) for s in specs]
@@ -309,9 +319,10 @@ def log_files(client, tracking_uri: str, mlflow_run_id: str, files: list[Path]) 
 @flow(name="gear-sweep", task_runner=ThreadPoolTaskRunner(max_workers=DEFAULT_PARALLEL))
 def sweep_flow(envs: list[str], methods: list[str], seeds: list[int], steps: int, data_dir: str = "./gear-data",
                tracking_uri: str | None = None, name: str = "sweep", overrides: dict | None = None,
-               steps_per_env: dict[str, int] | None = None) -> dict:
+               steps_per_env: dict[str, int] | None = None, overrides_per_env: dict[str, dict] | None = None) -> dict:
     """One run per (env, method, seed) with oracle labels, ``steps`` env steps each
-    (``steps_per_env`` sets an env's own), ``overrides`` applied to every config; then
+    (``steps_per_env`` sets an env's own), ``overrides`` applied to every config and
+    ``overrides_per_env`` to one env's over them; then
     the report under ``<data_dir>/sweeps/<name>/`` (results.md, results.csv,
     results.json, success_curves.png), also logged to the sweep's parent MLflow run
     (experiment ``gear-sweeps``, tag ``gear.sweep=<name>``, reused by a later
@@ -336,7 +347,8 @@ def sweep_flow(envs: list[str], methods: list[str], seeds: list[int], steps: int
     resumed) by this invocation, ``already_finished`` found finished."""
     started = time.perf_counter()
     logger = get_run_logger()
-    store, specs = prepare_sweep(envs, methods, seeds, steps, data_dir, name, overrides, steps_per_env)
+    store, specs = prepare_sweep(envs, methods, seeds, steps, data_dir, name, overrides, steps_per_env,
+                                 overrides_per_env)
     with sweep_tracking(specs[0].data_dir, tracking_uri) as uri:
         logger.info("sweep %s: %d runs, tracking %s", name, len(specs), uri)
         client = client_for(uri)
@@ -350,7 +362,8 @@ def sweep_flow(envs: list[str], methods: list[str], seeds: list[int], steps: int
         parent = parent_run(client, uri, name, {"gear.sweep.envs": ",".join(envs), "gear.sweep.methods": ",".join(methods),
                                            "gear.sweep.seeds": ",".join(map(str, seeds)), "gear.sweep.steps": str(steps),
                                            "gear.sweep.steps_per_env": str(steps_per_env or {}),
-                                           "gear.sweep.overrides": str(overrides or {})})
+                                           "gear.sweep.overrides": str(overrides or {}),
+                                           "gear.sweep.overrides_per_env": str(overrides_per_env or {})})
         paths = write_report(store, name, rows, curves, client, uri, parent)
         ran = sum(1 for r in rows if r["ran"])
         summary_metrics = {"runs_ran": ran, "runs_already_finished": len(rows) - ran}

@@ -44,6 +44,20 @@ def parse_steps_per_env(items: list[str]) -> dict[str, int]:
     return out
 
 
+def parse_overrides_per_env(items: list[str]) -> dict[str, dict]:
+    """``["pusher:demos=10", ...]`` as ``{"pusher": {"demos": 10}}`` (values as ``--set``'s);
+    raises ValueError naming a bad item."""
+    from flows.cli import _parse_overrides
+
+    out: dict[str, dict] = {}
+    for item in items:
+        env, sep, setting = item.partition(":")
+        if not sep or not env.strip() or "=" not in setting:
+            raise ValueError(f"--set-env {item!r} is not ENV:KEY=VALUE (e.g. pusher:demos=10)")
+        out.setdefault(env.strip(), {}).update(_parse_overrides([setting]))
+    return out
+
+
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     """Adds the ``sweep`` sub-command to ``subparsers`` (an argparse sub-parser set)."""
     from flows.cli import _count, _positive_int, add_task_runner_arguments
@@ -64,6 +78,9 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                         help="the sweep's name: its run ids (sweep-NAME-ENV-METHOD-sSEED) and report folder")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field of every run, e.g. --set policy.updates_per_round=100 (JSON values)")
+    parser.add_argument("--set-env", action="append", default=[], metavar="ENV:KEY=VALUE",
+                        help="override a config field of one env's runs, over --set, e.g. --set-env pusher:demos=10 "
+                             "(repeatable)")
     parser.add_argument("--max-parallel", type=_count("--max-parallel", "runs trained at once"), default=None,
                         help="runs trained at once on threads (--task-runner threads; default: one per core)")
     add_task_runner_arguments(parser)
@@ -100,14 +117,17 @@ def cmd_sweep(args) -> int:
     os.environ.setdefault("GEAR_TORCH_THREADS", "1")  # before the runner starts its workers: runs share the cores
     overrides = _parse_overrides(args.set)
     steps_per_env = parse_steps_per_env(args.steps_per_env)
-    values = (args.envs, args.methods, args.seeds, args.steps, args.data_dir, args.name, overrides, steps_per_env)
+    per_env = parse_overrides_per_env(args.set_env)
+    values = (args.envs, args.methods, args.seeds, args.steps, args.data_dir, args.name, overrides, steps_per_env,
+              per_env)
     plan_sweep(*values)  # the values, before anything is created
     runner = make_sweep_task_runner(args.task_runner, args.dask_address, args.dask_workers, args.max_parallel)
     _, specs = prepare_sweep(*values)  # the data dir and the runs stored in it
     with sweep_tracking(specs[0].data_dir, args.tracking_uri) as uri:
         summary = sweep_flow.with_options(task_runner=runner)(
             envs=args.envs, methods=args.methods, seeds=args.seeds, steps=args.steps, data_dir=args.data_dir,
-            tracking_uri=uri, name=args.name, overrides=overrides, steps_per_env=steps_per_env or None)
+            tracking_uri=uri, name=args.name, overrides=overrides, steps_per_env=steps_per_env or None,
+            overrides_per_env=per_env or None)
     print(aggregate_table_markdown(summary["rows"]))
     print(f"runs:              {summary['ran']} trained, {summary['already_finished']} already finished")
     for kind, path in summary["paths"].items():

@@ -174,10 +174,29 @@ def test_bad_sweep_values_are_named(tmp_path):
                         ({"seeds": [1, 1]}, "1 is given twice"), ({"seeds": [-1]}, "seed -1 is not accepted"),
                         ({"steps": 0}, "steps 0 is not accepted"),
                         ({"steps_per_env": {"locobot": 100}}, "names 'locobot', which is not one of the sweep's envs"),
-                        ({"overrides": {"policy.nope": 1}}, "unknown config field 'policy.nope'")]:
+                        ({"overrides": {"policy.nope": 1}}, "unknown config field 'policy.nope'"),
+                        ({"overrides_per_env": {"pusher": {"demos": 2}}}, "name 'pusher', which is not one of"),
+                        ({"overrides_per_env": {"four_rooms": {"demos": 2}}}, "demos=2: env 'four_rooms' has no "
+                                                                              "teleoperation script")]:
         with pytest.raises(ValueError, match=message):
             plan(**kw)
     assert not (tmp_path / "d").exists()
+
+
+def test_an_envs_own_overrides_go_over_the_sweeps_for_its_runs_only(tmp_path):
+    from flows.sweep import plan_sweep
+    from flows.sweep_cli import parse_overrides_per_env
+
+    per_env = parse_overrides_per_env(["pusher:demos=10", "pusher:policy.demo_fraction=0.25", "four_rooms:seed=1"])
+    assert per_env == {"pusher": {"demos": 10, "policy.demo_fraction": 0.25}, "four_rooms": {"seed": 1}}
+    with pytest.raises(ValueError, match=r"--set-env 'pusher=demos' is not ENV:KEY=VALUE"):
+        parse_overrides_per_env(["pusher=demos"])
+    specs = plan_sweep(envs=["four_rooms", "pusher"], methods=["gcsl"], seeds=[0], steps=300,
+                       data_dir=str(tmp_path / "d"), name="ok", overrides={"eval_episodes": 4, "demos": 0},
+                       steps_per_env=None, overrides_per_env={"pusher": {"demos": 10, "policy.demo_fraction": 0.25}})
+    assert {s.env: s.overrides for s in specs} == {
+        "four_rooms": {"eval_episodes": 4, "demos": 0},
+        "pusher": {"eval_episodes": 4, "demos": 10, "policy.demo_fraction": 0.25}}
 
 
 def test_cli_values_are_checked_before_any_work(tmp_path):
