@@ -58,6 +58,23 @@ def test_each_baseline_runs_the_dag_logs_success_and_a_loadable_checkpoint(prefe
     assert actions.shape == (2,) and all(0 <= a < 9 for a in actions)
     labels = summary["labels_used"]
     assert labels == (120 if method == "human-preferences" else 0)  # 40 a round, only the method that uses them
+    if method == "fbrl":  # the deployable PPO policy is a registered MLflow Model that acts as the checkpoint does
+        import mlflow
+        import pandas as pd
+
+        chosen = run.data.tags["gear.deployable_checkpoint"]
+        previous = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
+        mlflow.set_tracking_uri(summary["tracking_uri"])
+        mlflow.set_registry_uri(summary["tracking_uri"])
+        try:
+            model = mlflow.pyfunc.load_model(f"models:/gear-four_rooms-fbrl@run-{method}")
+        finally:
+            mlflow.set_tracking_uri(previous[0])
+            mlflow.set_registry_uri(previous[1])
+        frame = pd.DataFrame({"state_0": s[:, 0], "state_1": s[:, 1], "goal_0": 0.25, "goal_1": 0.25})
+        deployed, _ = policy_from_bytes(store.store.get_bytes(f"{store.base}/checkpoints/{chosen}"))
+        assert model.predict(frame, params={"temperature": 0.0})["action"].tolist() == \
+            deployed.act(s, g, np.random.default_rng(0), temperature=0.0).tolist()
     if method == "vice":
         acc = client.get_metric_history(run.info.run_id, "classifier_positive_accuracy")
         assert len(acc) == 3 and "checkpoints/classifier-000002.pt" in {
