@@ -63,14 +63,9 @@ def test_each_baseline_runs_the_dag_logs_success_and_a_loadable_checkpoint(prefe
         import pandas as pd
 
         chosen = run.data.tags["gear.deployable_checkpoint"]
-        previous = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
-        mlflow.set_tracking_uri(summary["tracking_uri"])
-        mlflow.set_registry_uri(summary["tracking_uri"])
-        try:
-            model = mlflow.pyfunc.load_model(f"models:/gear-four_rooms-fbrl@run-{method}")
-        finally:
-            mlflow.set_tracking_uri(previous[0])
-            mlflow.set_registry_uri(previous[1])
+        version = client.get_model_version_by_alias("gear-four_rooms-fbrl", f"run-{method}")  # (the run's client:
+        assert version.tags["gear.checkpoint"] == chosen  # no process-wide registry URI involved)
+        model = mlflow.pyfunc.load_model(version.source)
         frame = pd.DataFrame({"state_0": s[:, 0], "state_1": s[:, 1], "goal_0": 0.25, "goal_1": 0.25})
         deployed, _ = policy_from_bytes(store.store.get_bytes(f"{store.base}/checkpoints/{chosen}"))
         assert model.predict(frame, params={"temperature": 0.0})["action"].tolist() == \
