@@ -26,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 from prefect import flow, get_run_logger, task
@@ -45,6 +45,7 @@ SWEEP_EXPERIMENT = "gear-sweeps"
 SWEEP_TAG = "gear.sweep"
 SWEEP_LABELER = "oracle"
 DEFAULT_PARALLEL = max(1, os.cpu_count() or 1)
+PROGRESS_POLL_S = 30.0  # how often a sweep looks for runs that ended, for its partial report
 REPORT_FILES = {"markdown": "results.md", "csv": "results.csv", "json": "results.json", "figure": "success_curves.png"}
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 _RUN_ID_MAX = 128  # infra.shards.RunStore's limit
@@ -253,23 +254,73 @@ def sweep_run(spec: SweepRunSpec) -> dict:
     return read_run_result(client, spec, mlflow_run_id, ran)
 
 
-def run_sweep_tasks(store: BlobStore, specs: list[SweepRunSpec]) -> list[dict]:
+def run_sweep_tasks(store: BlobStore, specs: list[SweepRunSpec],
+                    on_progress: Callable[[dict[str, dict]], None] | None = None,
+                    poll_s: float | None = None) -> list[dict]:
     """Each run's ``sweep_run`` result, in ``specs`` order. The runs to train are
     submitted to the flow's task runner; the runs already finished are read back by a
     ``sweep_run`` called in the flow's own process (no worker needed: a sweep whose runs
-    are all finished starts no Dask cluster). Once all have ended, raises RuntimeError
-    naming the runs that failed (the others are stored)."""
+    are all finished starts no Dask cluster). While runs train, ``on_progress`` gets
+    the results so far (run id -> result) each time one more has ended (looked at every
+    ``poll_s`` seconds, default ``PROGRESS_POLL_S``). Once all have ended, raises RuntimeError naming the runs that
+    failed (the others are stored)."""
     finished = {s.run_id for s in specs if run_is_finished(RunStore(store, s.run_id).read_state(), s.steps)}
     futures = {s.run_id: sweep_run.submit(s) for s in specs if s.run_id not in finished}
     states = {s.run_id: sweep_run(s, return_state=True) for s in specs if s.run_id in finished}
-    wait(list(futures.values()))
-    states.update({run_id: future.state for run_id, future in futures.items()})
+    results = {run_id: state.result() for run_id, state in states.items() if state.is_completed()}
+    pending, poll_s = dict(futures), PROGRESS_POLL_S if poll_s is None else poll_s
+    while pending:
+        done, _ = wait(list(pending.values()), timeout=poll_s)
+        ended = [run_id for run_id, future in pending.items() if future in done]
+        for run_id in ended:
+            future = pending.pop(run_id)
+            future.wait()  # ended: this only records its final state on the future
+            states[run_id] = future.state
+            if future.state.is_completed():
+                results[run_id] = future.result()
+        if ended and pending and on_progress is not None:
+            on_progress(dict(results))
     failed = [(run_id, state) for run_id, state in states.items() if not state.is_completed()]
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(specs)} sweep runs failed ("
                            + "; ".join(f"{run_id}: {state.message}" for run_id, state in failed)
                            + "); the others are stored: invoke the sweep again to resume the failed ones")
-    return [futures[s.run_id].result() if s.run_id in futures else states[s.run_id].result() for s in specs]
+    return [results[s.run_id] for s in specs]
+
+
+def curves_of(specs: list[SweepRunSpec], results: dict[str, dict]) -> dict:
+    """``{env: {method: {seed: curve}}}`` of the runs in ``results`` (by run id)."""
+    curves: dict = {}
+    for spec in specs:
+        if spec.run_id in results:
+            curves.setdefault(spec.env, {}).setdefault(spec.method, {})[spec.seed] = results[spec.run_id]["curve"]
+    return curves
+
+
+def write_report_files(store, name: str, rows: list[dict], curves: dict, folder: Path,
+                       pending: list[str] | None = None) -> dict[str, str]:
+    """results.md, .csv, .json and success_curves.png written in ``folder`` and under
+    ``sweeps/<name>/`` of the store (``pending``: the runs still training, named in
+    results.md); returns where each went in the store."""
+    (folder / REPORT_FILES["markdown"]).write_text(results_table_markdown(rows, pending or ()))
+    (folder / REPORT_FILES["csv"]).write_text(results_csv(rows))
+    (folder / REPORT_FILES["json"]).write_text(results_json(rows))
+    success_curve_figure(curves, folder / REPORT_FILES["figure"])
+    paths = {}
+    for kind, filename in REPORT_FILES.items():
+        key = f"sweeps/{name}/{filename}"
+        store.put_bytes(key, (folder / filename).read_bytes())
+        paths[kind] = f"{store.url}/{key}"
+    return paths
+
+
+def write_partial_report(store, name: str, specs: list[SweepRunSpec], results: dict[str, dict]) -> None:
+    """The report of the runs finished so far, under ``sweeps/<name>/`` of the store
+    only (the parent MLflow run gets the whole one at the end)."""
+    rows = [results[s.run_id]["row"] for s in specs if s.run_id in results]
+    with tempfile.TemporaryDirectory() as tmp:
+        write_report_files(store, name, rows, curves_of(specs, results), Path(tmp),
+                           pending=[s.run_id for s in specs if s.run_id not in results])
 
 
 def parent_run(client, tracking_uri: str, name: str, tags: dict[str, str]) -> str:
@@ -292,17 +343,8 @@ def write_report(store, name: str, rows: list[dict], curves: dict, client, track
     """results.md, .csv, .json and success_curves.png under ``sweeps/<name>/`` of the
     store, and as artifacts of the parent run; returns where each went."""
     with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp)
-        (folder / REPORT_FILES["markdown"]).write_text(results_table_markdown(rows))
-        (folder / REPORT_FILES["csv"]).write_text(results_csv(rows))
-        (folder / REPORT_FILES["json"]).write_text(results_json(rows))
-        success_curve_figure(curves, folder / REPORT_FILES["figure"])
-        paths = {}
-        for kind, filename in REPORT_FILES.items():
-            key = f"sweeps/{name}/{filename}"
-            store.put_bytes(key, (folder / filename).read_bytes())
-            paths[kind] = f"{store.url}/{key}"
-        log_files(client, tracking_uri, parent_run_id, [folder / f for f in REPORT_FILES.values()])
+        paths = write_report_files(store, name, rows, curves, Path(tmp))
+        log_files(client, tracking_uri, parent_run_id, [Path(tmp) / f for f in REPORT_FILES.values()])
     return paths
 
 
@@ -354,11 +396,10 @@ def sweep_flow(envs: list[str], methods: list[str], seeds: list[int], steps: int
         client = client_for(uri)
         for env in dict.fromkeys(s.env for s in specs):  # the runs' experiments, before runs racing to create one
             ensure_experiment(client, f"gear-{env}", default_artifact_root(uri))
-        results = run_sweep_tasks(store, [replace(s, tracking_uri=uri) for s in specs])
+        results = run_sweep_tasks(store, [replace(s, tracking_uri=uri) for s in specs],
+                                  on_progress=lambda so_far: write_partial_report(store, name, specs, so_far))
         rows = [r["row"] for r in results]
-        curves: dict = {}
-        for spec, result in zip(specs, results):
-            curves.setdefault(spec.env, {}).setdefault(spec.method, {})[spec.seed] = result["curve"]
+        curves = curves_of(specs, {s.run_id: r for s, r in zip(specs, results)})
         parent = parent_run(client, uri, name, {"gear.sweep.envs": ",".join(envs), "gear.sweep.methods": ",".join(methods),
                                            "gear.sweep.seeds": ",".join(map(str, seeds)), "gear.sweep.steps": str(steps),
                                            "gear.sweep.steps_per_env": str(steps_per_env or {}),

@@ -85,9 +85,15 @@ def runs_table_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def results_table_markdown(rows: list[dict]) -> str:
-    """The sweep's results as markdown: the table per (env, method), then the one per run."""
-    return ("## Per env and method (success from rho_0)\n\n" + aggregate_table_markdown(rows)
+def results_table_markdown(rows: list[dict], pending: Sequence[str] = ()) -> str:
+    """The sweep's results as markdown: the table per (env, method), then the one per run.
+    ``pending``: the run ids still training, for a report written while the sweep goes
+    on (named in a first paragraph; the tables hold the finished runs only)."""
+    head = ""
+    if pending:
+        head = (f"Partial report: {len(rows)} of {len(rows) + len(pending)} runs finished, written again as each "
+                f"run ends. Not finished yet: {', '.join(pending)}.\n\n")
+    return (head + "## Per env and method (success from rho_0)\n\n" + aggregate_table_markdown(rows)
             + "\n## Per run\n\n" + runs_table_markdown(rows))
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from flows.sweep import SWEEP_EXPERIMENT, SWEEP_TAG, sweep_flow, sweep_run_id
+from flows.sweep import SWEEP_EXPERIMENT, SWEEP_TAG, sweep_flow, sweep_run_id, write_partial_report
 from flows.task_runners import make_task_runner
 from infra.sweep_report import curve_band, success_curve_figure
 from infra.tracking import client_for, default_artifact_root, default_tracking_uri
@@ -39,8 +39,17 @@ def sweeps(prefect_harness, tmp_path_factory):
     store, as `gear sweep` runs it; the wall time and gear-run flow runs of each."""
     data_dir = tmp_path_factory.mktemp("sweep-data")
     backend = default_tracking_uri(str(data_dir))
+    partial_reports = []  # results.md and results.json as written while the first invocation went on
+
+    def record_partial_report(store, name, specs, results):
+        write_partial_report(store, name, specs, results)
+        report = data_dir / "sweeps" / name
+        partial_reports.append(((report / "results.md").read_text(), json.loads((report / "results.json").read_text())))
+
     with local_tracking_server(backend, default_artifact_root(backend)) as uri, pytest.MonkeyPatch.context() as mp:
         mp.setenv("GEAR_TORCH_THREADS", "1")  # the Dask workers inherit it: 2 runs share the 2 cores
+        mp.setattr("flows.sweep.PROGRESS_POLL_S", 1.0)
+        mp.setattr("flows.sweep.write_partial_report", record_partial_report)
 
         def invoke():
             flow_runs, started = _gear_run_flow_runs(), time.perf_counter()
@@ -54,7 +63,8 @@ def sweeps(prefect_harness, tmp_path_factory):
         env_steps = {r["run_id"]: [(m.step, m.timestamp) for m in client.get_metric_history(r["mlflow_run_id"], "env_steps")]
                      for r in first[0]["rows"]}
         second = invoke()
-        yield {"data_dir": data_dir, "uri": uri, "first": first, "second": second, "env_steps_after_first": env_steps}
+        yield {"data_dir": data_dir, "uri": uri, "first": first, "second": second, "env_steps_after_first": env_steps,
+               "partial_reports": partial_reports}
 
 
 def test_a_sweep_trains_one_run_per_env_method_and_seed(sweeps):
@@ -96,6 +106,23 @@ def test_the_report_holds_the_tables_and_a_two_panel_figure(sweeps):
     height, width = image.shape[:2]
     assert width > 1.5 * height > 400 and image.shape[2] in (3, 4)  # two panels side by side
     assert image[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_a_partial_report_is_written_each_time_a_run_ends_while_others_train(sweeps):
+    partial = sweeps["partial_reports"]  # 8 runs on 2 workers, looked at every second
+    assert len(partial) >= 3, len(partial)
+    finished = [len(stored["rows"]) for _, stored in partial]
+    assert finished == sorted(set(finished)) and 1 <= finished[0] and finished[-1] <= 7, finished
+    all_ids = {sweep_run_id(NAME, e, m, s) for e in ENVS for m in METHODS for s in SEEDS}
+    for markdown, stored in partial:
+        done = {r["run_id"] for r in stored["rows"]}
+        assert done < all_ids
+        head = markdown.split("\n")[0]
+        assert head.startswith(f"Partial report: {len(done)} of 8 runs finished")
+        assert sorted(head.split("Not finished yet: ")[1].rstrip(".").split(", ")) == sorted(all_ids - done)
+        assert all(f"| {r['run_id']} |" in markdown for r in stored["rows"])
+    final = (sweeps["data_dir"] / "sweeps" / NAME / "results.md").read_text()
+    assert "Partial" not in final and final.startswith("## Per env and method")
 
 
 def test_the_parent_mlflow_run_holds_the_figure_and_the_tables(sweeps):
