@@ -304,7 +304,7 @@ def write_report_files(store, name: str, rows: list[dict], curves: dict, folder:
     results.md); returns where each went in the store."""
     (folder / REPORT_FILES["markdown"]).write_text(results_table_markdown(rows, pending or ()))
     (folder / REPORT_FILES["csv"]).write_text(results_csv(rows))
-    (folder / REPORT_FILES["json"]).write_text(results_json(rows))
+    (folder / REPORT_FILES["json"]).write_text(results_json(rows, curves))
     success_curve_figure(curves, folder / REPORT_FILES["figure"])
     paths = {}
     for kind, filename in REPORT_FILES.items():

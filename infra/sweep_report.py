@@ -117,10 +117,40 @@ def _json_safe(value):
     return value
 
 
-def results_json(rows: list[dict]) -> str:
-    """``{"rows": [...], "aggregated": [...]}`` as JSON (a value not measured is null)."""
+def results_json(rows: list[dict], curves: Mapping[str, Mapping[str, Mapping[object, Curve]]] | None = None) -> str:
+    """``{"rows": [...], "aggregated": [...], "curves": [...]}`` as JSON (a value not
+    measured is null); ``curves`` as one entry per run, ``{"env", "method", "seed",
+    "curve": [[env steps, success], ...]}``, so the file alone rebuilds the figure
+    (``read_results_json``)."""
+    entries = [{"env": env, "method": method, "seed": seed, "curve": [[float(x), float(y)] for x, y in curve]}
+               for env, methods in (curves or {}).items() for method, seeds in methods.items()
+               for seed, curve in seeds.items()]
     return json.dumps(_json_safe({"rows": [{k: r[k] for k in ROW_FIELDS} for r in rows],
-                                  "aggregated": aggregate_rows(rows)}), indent=2) + "\n"
+                                  "aggregated": aggregate_rows(rows), "curves": entries}), indent=2) + "\n"
+
+
+def read_results_json(texts: Sequence[str]) -> tuple[list[dict], dict]:
+    """The rows and curves (``{env: {method: {seed: curve}}}``) of one or more
+    ``results_json`` documents merged, e.g. the finished runs of one sweep kept from
+    several sessions; a run (env, method, seed) named again is taken from the later
+    document. A document without curves adds rows only; one that is not such a
+    document raises ValueError naming what is missing."""
+    rows: dict[tuple, dict] = {}
+    curves: dict = {}
+    for i, text in enumerate(texts):
+        doc = json.loads(text)
+        if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
+            raise ValueError(f"results document {i}: no 'rows' list; expected a sweep's results.json")
+        for row in doc["rows"]:
+            missing = [k for k in ("env", "method", "seed", "final_success") if k not in row]
+            if missing:
+                raise ValueError(f"results document {i}: a row lacks {', '.join(missing)}")
+            rows[(row["env"], row["method"], row["seed"])] = {k: (float("nan") if v is None else v)
+                                                              for k, v in row.items()}
+        for entry in doc.get("curves", []):
+            curves.setdefault(entry["env"], {}).setdefault(entry["method"], {})[entry["seed"]] = [
+                (x, y) for x, y in entry["curve"]]
+    return list(rows.values()), curves
 
 
 def curve_band(seed_curves: Mapping[object, Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ from matplotlib.image import imread
 
 from flows.sweep import SWEEP_EXPERIMENT, SWEEP_TAG, sweep_flow, sweep_run_id, write_partial_report
 from flows.task_runners import make_task_runner
-from infra.sweep_report import curve_band, success_curve_figure
+from infra.sweep_report import curve_band, read_results_json, results_json, success_curve_figure
 from infra.tracking import client_for, default_artifact_root, default_tracking_uri
 from infra.tracking_server import local_tracking_server
 from tests.test_flow import _overrides
@@ -102,6 +102,10 @@ def test_the_report_holds_the_tables_and_a_two_panel_figure(sweeps):
     assert len((report / "results.csv").read_text().splitlines()) == 1 + 8
     stored = json.loads((report / "results.json").read_text())
     assert len(stored["rows"]) == 8 and len(stored["aggregated"]) == 4
+    rows, curves = read_results_json([(report / "results.json").read_text()])  # the file alone rebuilds the figure
+    assert curves == {e: {m: {s: [tuple(p) for p in c] for s, c in seeds.items()} for m, seeds in methods.items()}
+                      for e, methods in summary["curves"].items()}
+    assert sorted(r["run_id"] for r in rows) == sorted(r["run_id"] for r in summary["rows"])
     image = imread(report / "success_curves.png")
     height, width = image.shape[:2]
     assert width > 1.5 * height > 400 and image.shape[2] in (3, 4)  # two panels side by side
@@ -258,3 +262,35 @@ def test_the_figure_has_one_panel_per_env(tmp_path):
     height, width = imread(success_curve_figure(curves, tmp_path / "f.png")).shape[:2]
     one = imread(success_curve_figure({"a": curves["a"]}, tmp_path / "g.png")).shape[1]
     assert width > 2.5 * one and height < width / 2.5
+
+
+def _row(env, method, seed, final):
+    return {"env": env, "method": method, "seed": seed, "final_success": final, "final_success_low": final - 0.1,
+            "final_success_high": min(1.0, final + 0.1), "best_success": final, "final_greedy_success": float("nan"),
+            "subgoals_reached": 0.5, "labels": 10, "env_steps": 1000, "wall_s": 1.0,
+            "run_id": f"sweep-x-{env}-{method}-s{seed}", "mlflow_run_id": "m", "ran": True}
+
+
+def test_reports_of_several_sessions_merge_into_one_comparison(tmp_path):
+    import subprocess
+    import sys
+
+    first = results_json([_row("four_rooms", "gear", 0, 0.5), _row("four_rooms", "vice", 0, 0.1)],
+                         {"four_rooms": {"gear": {0: [(500, 0.2), (1000, 0.5)]}, "vice": {0: [(1000, 0.1)]}}})
+    later = results_json([_row("four_rooms", "gear", 0, 0.9), _row("four_rooms", "gear", 1, 0.95)],
+                         {"four_rooms": {"gear": {0: [(500, 0.9), (1000, 0.9)], 1: [(500, 0.3), (1000, 0.95)]}}})
+    rows, curves = read_results_json([first, later])
+    finals = {(r["method"], r["seed"]): r["final_success"] for r in rows}
+    assert finals == {("gear", 0): 0.9, ("vice", 0): 0.1, ("gear", 1): 0.95}  # the later file wins
+    assert curves["four_rooms"]["gear"] == {0: [(500, 0.9), (1000, 0.9)], 1: [(500, 0.3), (1000, 0.95)]}
+    assert rows[0]["final_greedy_success"] != rows[0]["final_greedy_success"]  # null read back as nan
+    with pytest.raises(ValueError, match="results document 1: no 'rows' list"):
+        read_results_json([first, "{}"])
+    (tmp_path / "a.json").write_text(first)
+    (tmp_path / "b.json").write_text(later)
+    out = subprocess.run([sys.executable, "bench/comparison.py", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
+                          "--out", str(tmp_path / "report")], capture_output=True, text=True, check=True).stdout
+    assert "| four_rooms | gear | 0, 1 | 0.93 | 0.90, 0.95 |" in out
+    assert "| four_rooms | gear | s0: 0.5k, s1: 1k |" in out and "| four_rooms | vice | s0: - |" in out
+    assert (tmp_path / "report" / "comparison.md").read_text() in out
+    assert imread(tmp_path / "report" / "success_curves.png").shape[1] > 400
