@@ -147,6 +147,18 @@ def segment_ends(episodes: np.ndarray, streams: np.ndarray, success: np.ndarray)
     return ends, terminal
 
 
+def minus_anchored_distance(distance):
+    """Human Preferences' reward from a learnt distance ``distance(states, goals)``:
+    ``-(d(s', g) - d(g, g))``. Bradley-Terry fixes d only up to a constant (its loss sees
+    differences of d), and the constant drifts as the model is retrained; plain ``-d``
+    is then positive wherever d < 0, and PPO learns to stay away from the goal, where
+    the episode and its rewards end. Anchored at the goal the reward is the same for any
+    shift of d, and 0 at the goal, as FBRL's and VICE's are at most."""
+    def reward(next_states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        return -(np.asarray(distance(next_states, goals)) - np.asarray(distance(goals, goals)))
+    return reward
+
+
 def ppo_update(policy: PPOGoalPolicy, optimizer_state: dict | None, env, data: Rollouts, config: PPOConfig,
                seed: int) -> tuple[dict[str, float], dict]:
     """One PPO update of ``policy`` on ``data`` (rollouts of this very policy), in place.

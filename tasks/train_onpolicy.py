@@ -20,7 +20,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from envs.goal_command import GoalCommandEnv
-from gear_core.onpolicy import PPOGoalPolicy, Rollouts, ppo_update, segment_ends
+from gear_core.onpolicy import PPOGoalPolicy, Rollouts, minus_anchored_distance, ppo_update, segment_ends
 from gear_core.vice import SuccessClassifier, train_classifier as fit_classifier
 from infra.checkpoints import classifier_to_bytes, ppo_policy_to_bytes
 from infra.corruption import never_retry_corruption
@@ -61,7 +61,7 @@ def reward_function(ctx: RunContext, round_index: int):
         return lambda s, g: -env.oracle_distance(s, g)
     if kind == "proximity":
         model = load_latest_proximity(ctx, upto_round=round_index)
-        return None if model is None else (lambda s, g: -model.distance(s, g))
+        return None if model is None else minus_anchored_distance(model.distance)
     if kind == "classifier":
         model = load_latest_classifier(ctx, upto_round=round_index)
         return None if model is None else model.log_success

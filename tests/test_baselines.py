@@ -9,7 +9,7 @@ from envs import make_env
 from envs.goal_command import GoalCommandEnv
 from flows.gear_flow import build_config, gear_run_flow
 from gear_core.config import ClassifierConfig, NetworkConfig, PPOConfig, RunConfig
-from gear_core.onpolicy import PPOGoalPolicy, Rollouts, ppo_update, segment_ends
+from gear_core.onpolicy import PPOGoalPolicy, Rollouts, minus_anchored_distance, ppo_update, segment_ends
 from gear_core.parts import Method, register_method
 from gear_core.vice import SuccessClassifier, train_classifier
 from infra.blob_store import LocalBlobStore
@@ -121,6 +121,29 @@ def test_fbrl_reward_is_minus_the_oracle_distance_checked_by_hand():
     wrapped.reset(seed=0, options={"state": np.array([0.25, 0.40])})
     _, r, terminated, truncated, _ = wrapped.step(3)  # N: to (0.25, 0.45)
     assert r == pytest.approx(-0.2) and not terminated and not truncated
+
+
+def test_human_preferences_reward_does_not_move_with_the_learnt_distances_constant():
+    """Bradley-Terry learns d only up to a constant: a model whose distances are all
+    shifted by 7 (its output bias) pays the same reward, 0 at the goal itself."""
+    import torch
+
+    from gear_core.config import ProximityConfig
+    from gear_core.proximity import ProximityModel
+
+    env = make_env("four_rooms")
+    model = ProximityModel(env.spec_.low, env.spec_.high, ProximityConfig(), seed=3)
+    rng = np.random.default_rng(0)
+    states = rng.uniform(env.spec_.low, env.spec_.high, size=(64, 2))
+    goals = np.tile(env.forward_goal, (64, 1))
+    before, d_before = minus_anchored_distance(model.distance)(states, goals), model.distance(states, goals)
+    last = [m for m in model.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.bias += 7.0
+    np.testing.assert_allclose(model.distance(states, goals) - d_before, 7.0, atol=1e-5)  # every d moved
+    after = minus_anchored_distance(model.distance)(states, goals)
+    np.testing.assert_allclose(after, before, atol=1e-5)  # the reward did not
+    np.testing.assert_allclose(minus_anchored_distance(model.distance)(goals, goals), 0.0, atol=1e-6)
 
 
 def test_the_goal_command_env_passes_sb3s_checks_and_never_resets_the_robot():
