@@ -108,7 +108,16 @@ def make_sweep_task_runner(task_runner: str, dask_address: str | None, dask_work
 def cmd_sweep(args) -> int:
     """Checks every value (ValueError naming the bad one) before any work, starts a local
     MLflow tracking server over the data dir's store unless ``--tracking-uri`` is given,
-    runs the ``gear-sweep`` flow, and prints the table per (env, method) and the paths."""
+    runs the ``gear-sweep`` flow, and prints the table per (env, method) and the paths.
+
+    Prefect's temporary API server is spawned first (``flows.run_progress.EarlyServer``,
+    as for ``gear run``), and ``PREFECT_API_URL`` points at it before the Dask workers
+    start, so they report to it: without it each worker process started a temporary
+    server of its own, over the same database, each costing a start-up (about a minute
+    on this 2-core machine while the runs train)."""
+    from flows.run_progress import start_prefect_server_early
+
+    server = start_prefect_server_early()  # beside the imports and checks below
     from flows.cli import _parse_overrides
     from flows.sweep import plan_sweep, prepare_sweep, sweep_flow, sweep_tracking
     from infra.sweep_report import aggregate_table_markdown
@@ -123,6 +132,7 @@ def cmd_sweep(args) -> int:
     plan_sweep(*values)  # the values, before anything is created
     runner = make_sweep_task_runner(args.task_runner, args.dask_address, args.dask_workers, args.max_parallel)
     _, specs = prepare_sweep(*values)  # the data dir and the runs stored in it
+    server.wait()
     with sweep_tracking(specs[0].data_dir, args.tracking_uri) as uri:
         summary = sweep_flow.with_options(task_runner=runner)(
             envs=args.envs, methods=args.methods, seeds=args.seeds, steps=args.steps, data_dir=args.data_dir,

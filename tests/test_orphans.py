@@ -249,6 +249,17 @@ def test_a_normal_run_exits_0_prints_its_summary_and_leaves_nothing(gear):
     gear.assert_nothing_left()
 
 
+@scenario("sweep", "--envs", "four_rooms", "--methods", "gcsl", "--seeds", "0", "1", "--steps", "100", "--name", "tiny",
+          *TINY_RUN[8:], "--task-runner", "dask", "--dask-workers", "2")
+def test_a_sweep_on_dask_reports_to_one_prefect_server_and_leaves_nothing(gear):
+    assert gear.returncode() == 0, gear.log()
+    assert "2 trained, 0 already finished" in gear.out.read_text()
+    assert len(gear.seen(DASK_WORKER)) >= 2
+    servers = gear.seen(PREFECT_SERVER)  # the workers report to the CLI's server, not one each of their own
+    assert len(servers) == 1, [gear.commands[pid][:160] for pid in servers]
+    gear.assert_nothing_left()
+
+
 @scenario("run", "--steps", "0")
 def test_an_argument_error_keeps_its_exit_code_and_message(gear):
     assert gear.returncode() == 2
