@@ -53,7 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     missing = [str(f) for f in args.files if not f.is_file()]
     if missing:
         parser.error(f"no such results file: {', '.join(missing)}")
-    rows, curves = read_results_json([f.read_text() for f in args.files])
+    try:
+        rows, curves = read_results_json([(str(f), f.read_text()) for f in args.files])
+    except ValueError as exc:
+        parser.error(str(exc))
     if not rows:
         parser.error("the results files hold no runs")
     rows.sort(key=lambda r: (r["env"], r["method"], r["seed"]))

@@ -60,10 +60,19 @@ def _set(obj, parts: list[str], value, path: str):
         raise ValueError(f"--set {path}={value!r} is not accepted: {exc}") from None
 
 
+# the run's identity, given by the command's own options: an override would contradict
+# them (a sweep's run id says s0 while --set seed=1 trains seed 1)
+IDENTITY_FIELDS = {"env": "--env", "method": "--method", "labeler": "--labeler", "steps": "--steps", "seed": "--seed"}
+
+
 def apply_overrides(config: RunConfig, overrides: dict | None) -> RunConfig:
-    """``config`` with each ``{"dotted.key": value}`` set, in order."""
+    """``config`` with each ``{"dotted.key": value}`` set, in order. The run's identity
+    (``IDENTITY_FIELDS``) is not an override: it is refused, naming the option to use."""
     for key, value in (overrides or {}).items():
         if not isinstance(key, str) or not key or any(not p for p in key.split(".")):
             raise ValueError(f"config key {key!r} is not accepted: give a dotted field name such as policy.lr")
+        if key in IDENTITY_FIELDS:
+            raise ValueError(f"--set {key}={value!r} is not accepted: the run's {key} is given by "
+                             f"{IDENTITY_FIELDS[key]} (for gear sweep: --envs, --methods, --seeds, --steps)")
         config = _set(config, key.split("."), value, key)
     return config

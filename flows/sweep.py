@@ -279,7 +279,11 @@ def run_sweep_tasks(store: BlobStore, specs: list[SweepRunSpec],
             if future.state.is_completed():
                 results[run_id] = future.result()
         if ended and pending and on_progress is not None:
-            on_progress(dict(results))
+            try:
+                on_progress(dict(results))
+            except Exception as exc:  # noqa: BLE001 - a report that cannot be written must not stop the runs
+                get_run_logger().warning("sweep: the partial report was not written (%s: %s); the runs go on",
+                                         type(exc).__name__, exc)
     failed = [(run_id, state) for run_id, state in states.items() if not state.is_completed()]
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(specs)} sweep runs failed ("
@@ -316,7 +320,8 @@ def write_report_files(store, name: str, rows: list[dict], curves: dict, folder:
 
 def write_partial_report(store, name: str, specs: list[SweepRunSpec], results: dict[str, dict]) -> None:
     """The report of the runs finished so far, under ``sweeps/<name>/`` of the store
-    only (the parent MLflow run gets the whole one at the end)."""
+    only (the parent MLflow run gets the whole one at the end); the runs not in
+    ``results`` (training, waiting, or failed) are named as not finished."""
     rows = [results[s.run_id]["row"] for s in specs if s.run_id in results]
     with tempfile.TemporaryDirectory() as tmp:
         write_report_files(store, name, rows, curves_of(specs, results), Path(tmp),

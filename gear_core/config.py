@@ -282,6 +282,10 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.ent_coef and vf_coef must be >= 0, got {self.ent_coef}, {self.vf_coef}")
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"PPOConfig.hidden must be positive widths, got {self.hidden!r}")
+        for name, least in (("n_epochs", 1), ("batch_size", 2)):  # SB3 asserts a minibatch of at least 2
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"PPOConfig.{name} must be an integer >= {least}, got {value!r}")
 
 
 @dataclass(frozen=True)

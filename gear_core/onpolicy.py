@@ -20,12 +20,16 @@ one too (both truncations: their reward gets gamma * V(s', g), as SB3 does for t
 limits). The robot is never reset.
 
 Why SB3 and not a hand-written PPO: the clipped objective, GAE, advantage
-normalisation, value clipping and their logged diagnostics are SB3's, well tested;
+normalisation (no value clipping: SB3's default, ``clip_range_vf`` unset) and their logged
+diagnostics are SB3's, well tested;
 what is written here is the seam (observations, rollouts as rows, the buffer filled
 from them)."""
 
 from __future__ import annotations
 
+import contextlib
+import random
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -83,7 +87,7 @@ class PPOGoalPolicy:
         self.encoder = ObservationEncoder(state_low, state_high, periodic_dims, goal_dims)
         self.layout = {"periodic_dims": tuple(sorted(int(i) for i in periodic_dims)),
                        "goal_dims": tuple(sorted(set(int(i) for i in goal_dims)))}
-        with torch.random.fork_rng():  # SB3 initialises from torch's global generator: seeded here, restored after
+        with _global_generators_kept():  # SB3 initialises from torch's global generator: seeded here, restored after
             torch.manual_seed(int(seed))
             self.net = ActorCriticPolicy(self.encoder.space, spaces.Discrete(self.n_actions), FloatSchedule(config.lr),
                                          **policy_kwargs(config))
@@ -147,6 +151,25 @@ def segment_ends(episodes: np.ndarray, streams: np.ndarray, success: np.ndarray)
     return ends, terminal
 
 
+# SB3 seeds and draws from process-wide generators: ``PPO(seed=...)`` reseeds Python's
+# ``random``, NumPy's legacy global generator and torch's, and its minibatch order comes
+# from ``np.random``. Two PPO updates in threads of one process (a sweep on the threads
+# runner) would share them, so each update holds this lock and gives the generators back
+# as it found them; in its own process (Dask) an update is reproducible from its seed.
+_GLOBAL_RNG_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _global_generators_kept():
+    with _GLOBAL_RNG_LOCK, torch.random.fork_rng():
+        py_state, np_state = random.getstate(), np.random.get_state()
+        try:
+            yield
+        finally:
+            random.setstate(py_state)
+            np.random.set_state(np_state)
+
+
 def minus_anchored_distance(distance):
     """Human Preferences' reward from a learnt distance ``distance(states, goals)``:
     ``-(d(s', g) - d(g, g))``. Bradley-Terry fixes d only up to a constant (its loss sees
@@ -165,12 +188,18 @@ def ppo_update(policy: PPOGoalPolicy, optimizer_state: dict | None, env, data: R
     ``env``: a Gymnasium env with the policy's observation and action spaces (SB3's PPO
     is built on one; it is never stepped here). Returns (metrics, the optimiser's
     state, to resume the next update from)."""
+    n = len(data.actions)
+    if n < 2:
+        raise ValueError(f"a PPO update needs at least 2 rows of rollouts, got {n}")
+    with _global_generators_kept():
+        return _ppo_update(policy, optimizer_state, env, data, config, seed)
+
+
+def _ppo_update(policy, optimizer_state, env, data: Rollouts, config: PPOConfig, seed: int):
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
 
     n = len(data.actions)
-    if n < 2:
-        raise ValueError(f"a PPO update needs at least 2 rows of rollouts, got {n}")
     with warnings.catch_warnings():  # a round's rows rarely divide by the minibatch: the last one is short, as meant
         warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
         model = PPO("MlpPolicy", env, learning_rate=config.lr, n_steps=n, batch_size=min(config.batch_size, n),

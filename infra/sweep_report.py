@@ -129,25 +129,31 @@ def results_json(rows: list[dict], curves: Mapping[str, Mapping[str, Mapping[obj
                                   "aggregated": aggregate_rows(rows), "curves": entries}), indent=2) + "\n"
 
 
-def read_results_json(texts: Sequence[str]) -> tuple[list[dict], dict]:
+def read_results_json(documents: Sequence[tuple[str, str]]) -> tuple[list[dict], dict]:
     """The rows and curves (``{env: {method: {seed: curve}}}``) of one or more
-    ``results_json`` documents merged, e.g. the finished runs of one sweep kept from
-    several sessions; a run (env, method, seed) named again is taken from the later
-    document. A document without curves adds rows only; one that is not such a
-    document raises ValueError naming what is missing."""
+    ``results_json`` documents, given as (name, text) pairs, merged: e.g. the finished
+    runs of one sweep kept from several sessions; a run (env, method, seed) named again
+    is taken from the later document. A document without curves adds rows only; one
+    that is not such a document raises ValueError naming it and what is wrong."""
     rows: dict[tuple, dict] = {}
     curves: dict = {}
-    for i, text in enumerate(texts):
-        doc = json.loads(text)
+    for name, text in documents:
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{name}: not JSON ({exc}); expected a sweep's results.json") from None
         if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
-            raise ValueError(f"results document {i}: no 'rows' list; expected a sweep's results.json")
-        for row in doc["rows"]:
+            raise ValueError(f"{name}: no 'rows' list; expected a sweep's results.json")
+        for i, row in enumerate(doc["rows"]):
             missing = [k for k in ("env", "method", "seed", "final_success") if k not in row]
             if missing:
-                raise ValueError(f"results document {i}: a row lacks {', '.join(missing)}")
+                raise ValueError(f"{name}: row {i} lacks {', '.join(missing)}")
             rows[(row["env"], row["method"], row["seed"])] = {k: (float("nan") if v is None else v)
                                                               for k, v in row.items()}
-        for entry in doc.get("curves", []):
+        for i, entry in enumerate(doc.get("curves", [])):
+            missing = [k for k in ("env", "method", "seed", "curve") if k not in entry]
+            if missing:
+                raise ValueError(f"{name}: curve {i} lacks {', '.join(missing)}")
             curves.setdefault(entry["env"], {}).setdefault(entry["method"], {})[entry["seed"]] = [
                 (x, y) for x, y in entry["curve"]]
     return list(rows.values()), curves

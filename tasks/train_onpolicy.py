@@ -100,20 +100,22 @@ def train_ppo_policy(ctx: RunContext, round_index: int) -> dict:
 
 def visited_states(ctx: RunContext, round_index: int, most: int) -> tuple[np.ndarray, np.ndarray]:
     """(next states, their commanded goals) of the newest rounds up to ``round_index``,
-    at most ``most`` rows (the newest)."""
+    at most ``most`` rows: the newest (shards newest first, and of the oldest shard
+    taken, its last rows)."""
     spec = ctx.spec
     keys = sorted((k for k in ctx.store.shards() if k.round <= round_index), reverse=True)
     states, goals, n = [], [], 0
     for k in keys:
+        if n >= most:
+            break
         df = ctx.store.read_shard(k)
+        df = df.iloc[max(0, len(df) - (most - n)):]
         states.append(frame_states(df, "next_obs", spec.state_dim))
         goals.append(frame_states(df, "goal", spec.state_dim))
         n += len(df)
-        if n >= most:
-            break
     if not states:
         return np.zeros((0, spec.state_dim)), np.zeros((0, spec.state_dim))
-    return np.concatenate(states)[:most], np.concatenate(goals)[:most]
+    return np.concatenate(states), np.concatenate(goals)
 
 
 def goal_examples(ctx: RunContext) -> tuple[np.ndarray, np.ndarray]:

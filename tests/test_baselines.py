@@ -190,6 +190,46 @@ def test_a_ppo_update_raises_the_probability_of_the_rewarded_action():
     assert before < 0.2 and p_rewarded() > 0.4
 
 
+def test_ppo_updates_in_threads_side_by_side_match_one_alone_and_leave_the_global_generators():
+    """A sweep on the threads runner trains PPO runs in one process: SB3 reseeds and
+    draws from the process-wide generators, so two updates side by side must each give
+    what it gives alone, and leave NumPy's and Python's global generators as found."""
+    import random
+    import threading
+
+    import torch
+
+    env = make_env("four_rooms")
+    spec = env.spec_
+    config = PPOConfig(hidden=(16, 16), n_epochs=3, batch_size=16)
+    rng = np.random.default_rng(1)
+    states = rng.uniform(-0.5, 0.5, size=(200, 2))
+    goals = np.ascontiguousarray(np.broadcast_to(spec.forward_goal, states.shape))
+    ends, terminal = segment_ends(np.arange(200) // 20, np.zeros(200), np.zeros(200, dtype=bool))
+    data = Rollouts(states, rng.integers(0, 9, 200), states, goals, rng.normal(size=200), ends, terminal)
+
+    def update(seed: int, out: dict) -> None:
+        policy = PPOGoalPolicy(spec.low, spec.high, spec.n_actions, config, seed=0)
+        ppo_update(policy, None, GoalCommandEnv(env), data, config, seed=seed)
+        out[seed] = torch.cat([p.detach().flatten() for p in policy.net.parameters()])
+
+    alone: dict = {}
+    np.random.seed(123)
+    random.seed(123)
+    np_state, py_state = np.random.get_state()[1].copy(), random.getstate()
+    for seed in (1, 2):
+        update(seed, alone)
+    assert np.array_equal(np.random.get_state()[1], np_state) and random.getstate() == py_state
+    side_by_side: dict = {}
+    threads = [threading.Thread(target=update, args=(seed, side_by_side)) for seed in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not torch.equal(alone[1], alone[2])  # the seeds differ, so do the updates
+    assert torch.equal(side_by_side[1], alone[1]) and torch.equal(side_by_side[2], alone[2])
+
+
 def test_segments_end_at_episode_and_collector_boundaries_and_only_reached_goals_are_terminal():
     episodes = np.array([0, 0, 0, 1, 1, 0, 0])
     streams = np.array([0, 0, 0, 0, 0, 1, 1])
@@ -226,6 +266,10 @@ def test_bad_baseline_settings_stop_before_any_work(tmp_path):
         build_config("four_rooms", "ppo", "oracle", 2000, 0, None)
     with pytest.raises(ValueError, match=r"PPOConfig.gamma must be in \(0, 1\], got 1.5"):
         build_config("four_rooms", "fbrl", "oracle", 2000, 0, {"ppo.gamma": 1.5})
+    with pytest.raises(ValueError, match=r"--set ppo.batch_size=1 is not accepted: PPOConfig.batch_size must be an integer >= 2, got 1"):
+        build_config("four_rooms", "fbrl", "oracle", 2000, 0, {"ppo.batch_size": 1})
+    with pytest.raises(ValueError, match=r"PPOConfig.n_epochs must be an integer >= 1, got 2.5"):
+        PPOConfig(n_epochs=2.5)
     with pytest.raises(ValueError, match=r"learner 'ppo' needs a reward"):
         register_method(Method("ppo-without-reward", "task_goal", "none", "none", learner="ppo"))
     with pytest.raises(ValueError, match=r"unknown reward 'dense'; accepted: none, proximity"):

@@ -102,7 +102,7 @@ def test_the_report_holds_the_tables_and_a_two_panel_figure(sweeps):
     assert len((report / "results.csv").read_text().splitlines()) == 1 + 8
     stored = json.loads((report / "results.json").read_text())
     assert len(stored["rows"]) == 8 and len(stored["aggregated"]) == 4
-    rows, curves = read_results_json([(report / "results.json").read_text()])  # the file alone rebuilds the figure
+    rows, curves = read_results_json([("results.json", (report / "results.json").read_text())])  # the file alone rebuilds the figure
     assert curves == {e: {m: {s: [tuple(p) for p in c] for s, c in seeds.items()} for m, seeds in methods.items()}
                       for e, methods in summary["curves"].items()}
     assert sorted(r["run_id"] for r in rows) == sorted(r["run_id"] for r in summary["rows"])
@@ -208,7 +208,10 @@ def test_bad_sweep_values_are_named(tmp_path):
                         ({"overrides": {"policy.nope": 1}}, "unknown config field 'policy.nope'"),
                         ({"overrides_per_env": {"pusher": {"demos": 2}}}, "name 'pusher', which is not one of"),
                         ({"overrides_per_env": {"four_rooms": {"demos": 2}}}, "demos=2: env 'four_rooms' has no "
-                                                                              "teleoperation script")]:
+                                                                              "teleoperation script"),
+                        ({"overrides_per_env": {"four_rooms": {"seed": 1}}},
+                         "--set seed=1 is not accepted: the run's seed is given by --seed"),
+                        ({"overrides": {"steps": 10}}, "--set steps=10 is not accepted: the run's steps")]:
         with pytest.raises(ValueError, match=message):
             plan(**kw)
     assert not (tmp_path / "d").exists()
@@ -218,8 +221,8 @@ def test_an_envs_own_overrides_go_over_the_sweeps_for_its_runs_only(tmp_path):
     from flows.sweep import plan_sweep
     from flows.sweep_cli import parse_overrides_per_env
 
-    per_env = parse_overrides_per_env(["pusher:demos=10", "pusher:policy.demo_fraction=0.25", "four_rooms:seed=1"])
-    assert per_env == {"pusher": {"demos": 10, "policy.demo_fraction": 0.25}, "four_rooms": {"seed": 1}}
+    per_env = parse_overrides_per_env(["pusher:demos=10", "pusher:policy.demo_fraction=0.25", "four_rooms:eval_episodes=3"])
+    assert per_env == {"pusher": {"demos": 10, "policy.demo_fraction": 0.25}, "four_rooms": {"eval_episodes": 3}}
     with pytest.raises(ValueError, match=r"--set-env 'pusher=demos' is not ENV:KEY=VALUE"):
         parse_overrides_per_env(["pusher=demos"])
     specs = plan_sweep(envs=["four_rooms", "pusher"], methods=["gcsl"], seeds=[0], steps=300,
@@ -279,13 +282,17 @@ def test_reports_of_several_sessions_merge_into_one_comparison(tmp_path):
                          {"four_rooms": {"gear": {0: [(500, 0.2), (1000, 0.5)]}, "vice": {0: [(1000, 0.1)]}}})
     later = results_json([_row("four_rooms", "gear", 0, 0.9), _row("four_rooms", "gear", 1, 0.95)],
                          {"four_rooms": {"gear": {0: [(500, 0.9), (1000, 0.9)], 1: [(500, 0.3), (1000, 0.95)]}}})
-    rows, curves = read_results_json([first, later])
+    rows, curves = read_results_json([("a.json", first), ("b.json", later)])
     finals = {(r["method"], r["seed"]): r["final_success"] for r in rows}
     assert finals == {("gear", 0): 0.9, ("vice", 0): 0.1, ("gear", 1): 0.95}  # the later file wins
     assert curves["four_rooms"]["gear"] == {0: [(500, 0.9), (1000, 0.9)], 1: [(500, 0.3), (1000, 0.95)]}
     assert rows[0]["final_greedy_success"] != rows[0]["final_greedy_success"]  # null read back as nan
-    with pytest.raises(ValueError, match="results document 1: no 'rows' list"):
-        read_results_json([first, "{}"])
+    with pytest.raises(ValueError, match="b.json: no 'rows' list"):
+        read_results_json([("a.json", first), ("b.json", "{}")])
+    with pytest.raises(ValueError, match="c.json: not JSON"):
+        read_results_json([("c.json", "rows")])
+    with pytest.raises(ValueError, match="d.json: row 0 lacks seed, final_success"):
+        read_results_json([("d.json", '{"rows": [{"env": "four_rooms", "method": "gear"}]}')])
     (tmp_path / "a.json").write_text(first)
     (tmp_path / "b.json").write_text(later)
     out = subprocess.run([sys.executable, "bench/comparison.py", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
