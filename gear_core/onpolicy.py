@@ -172,13 +172,20 @@ def _global_generators_kept():
 
 def minus_anchored_distance(distance):
     """Human Preferences' reward from a learnt distance ``distance(states, goals)``:
-    ``-(d(s', g) - d(g, g))``. Bradley-Terry fixes d only up to a constant (its loss sees
-    differences of d), and the constant drifts as the model is retrained; plain ``-d``
-    is then positive wherever d < 0, and PPO learns to stay away from the goal, where
-    the episode and its rewards end. Anchored at the goal the reward is the same for any
-    shift of d, and 0 at the goal, as FBRL's and VICE's are at most."""
+    ``-(d(s', g) - d(g, g)) / std(d(s', g))`` over the rows scored together (a round's
+    rollouts). Bradley-Terry fixes d only up to a constant and a scale (its loss sees
+    differences of d, and they grow as the model grows confident), and both drift as
+    the model is retrained. Plain ``-d`` is positive wherever d < 0, and PPO then learns
+    to stay away from the goal, where the episode and its rewards end; a reward of -100
+    a step (measured: d's differences reach hundreds) makes the value loss dominate the
+    clipped gradient. Anchored at the goal and scaled to unit spread (the reward
+    normalisation of Christiano et al. 2017, with the goal as the zero in place of the
+    mean) the reward is the same for any shift or scale of d, and 0 at the goal, as
+    FBRL's and VICE's are at most."""
     def reward(next_states: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        return -(np.asarray(distance(next_states, goals)) - np.asarray(distance(goals, goals)))
+        d = np.asarray(distance(next_states, goals), dtype=np.float64)
+        spread = float(d.std()) if d.size > 1 else 0.0
+        return -(d - np.asarray(distance(goals, goals), dtype=np.float64)) / max(spread, 1e-8)
     return reward
 
 

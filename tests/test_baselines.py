@@ -124,8 +124,8 @@ def test_fbrl_reward_is_minus_the_oracle_distance_checked_by_hand():
 
 
 def test_human_preferences_reward_does_not_move_with_the_learnt_distances_constant():
-    """Bradley-Terry learns d only up to a constant: a model whose distances are all
-    shifted by 7 (its output bias) pays the same reward, 0 at the goal itself."""
+    """Bradley-Terry learns d only up to a constant and a scale: a model whose distances
+    are all shifted by 7 (its output bias) pays the same reward, 0 at the goal itself."""
     import torch
 
     from gear_core.config import ProximityConfig
@@ -142,8 +142,13 @@ def test_human_preferences_reward_does_not_move_with_the_learnt_distances_consta
         last.bias += 7.0
     np.testing.assert_allclose(model.distance(states, goals) - d_before, 7.0, atol=1e-5)  # every d moved
     after = minus_anchored_distance(model.distance)(states, goals)
-    np.testing.assert_allclose(after, before, atol=1e-5)  # the reward did not
+    np.testing.assert_allclose(after, before, atol=2e-3)  # the reward did not (float32 distances, divided by their spread)
     np.testing.assert_allclose(minus_anchored_distance(model.distance)(goals, goals), 0.0, atol=1e-6)
+    assert np.std(after) == pytest.approx(1.0)  # unit spread over the rows scored together
+    oracle = env.oracle_distance
+    for shift, scale in [(0.0, 1.0), (-3.0, 1.0), (5.0, 40.0)]:  # and for any scale of d as well
+        np.testing.assert_allclose(minus_anchored_distance(lambda s, g: shift + scale * oracle(s, g))(states, goals),
+                                   -oracle(states, goals) / oracle(states, goals).std(), atol=1e-9)
 
 
 def test_the_goal_command_env_passes_sb3s_checks_and_never_resets_the_robot():
