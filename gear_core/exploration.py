@@ -256,12 +256,12 @@ def explore(env, n_steps: int, strategy: str, policy: _Policy | None, proximity:
             if on_step is not None and steps % report_every == 0:
                 on_step(steps)
             history.append(s2)
+            if policy is not None and not is_random and np.linalg.norm((s2 - subgoal)[goal_index]) < spec.success_threshold:
+                stats.subgoals_reached += 1  # also where the sub-goal is the task goal, reached on this step
+                need_subgoal = True
             if info["is_success"]:
                 stats.goals_reached += 1
                 break
-            if policy is not None and not is_random and np.linalg.norm((s2 - subgoal)[goal_index]) < spec.success_threshold:
-                stats.subgoals_reached += 1
-                need_subgoal = True
             if (policy is not None and random_left == 0 and len(history) > config.stop_window
                     and np.linalg.norm(history[-1 - config.stop_window] - s2) < spec.stop_threshold):
                 stats.stops += 1

@@ -6,8 +6,10 @@ A row is one run of the sweep (``ROW_FIELDS``): its env, method and seed, the su
 rate from rho_0 at its last checkpoint (``final_success``, with its 95% Wilson interval
 ``final_success_low`` .. ``final_success_high``) and at its best one,
 the greedy success at the last checkpoint, the share of commanded sub-goals reached
-(``subgoals_reached``, the mean over rounds; for a method that commands the task goal
-itself, the share of episodes that reached it), labels used, env steps, wall time, the
+(``subgoals_reached``, the mean over rounds: of the policy's sub-goal commands, one
+every ``exploration.subgoal_every`` steps or after reaching one, those it reached, the
+task goal included; for the PPO baselines, which command the task goal once an episode,
+the share of episodes that reached it), labels used, env steps, wall time, the
 run's id and its MLflow run id, and whether this invocation of the sweep trained it
 (``ran``) or found it finished. A curve is a run's ``eval_success_rate`` as
 ``[(env steps, value), ...]``.

@@ -191,6 +191,25 @@ def test_exploration_alternates_goals_and_stops_trigger_random_steps():
     assert st.steps_taken == n and st.steps_stored == len(out["action"]) < n
 
 
+class _AlwaysNorth:
+    def act(self, states, goals, rng, temperature=0.0):
+        return np.full(len(np.atleast_2d(states)), 3, dtype=int)  # N on Four Rooms
+
+
+def test_a_subgoal_that_is_the_task_goal_counts_as_reached_on_the_step_that_reaches_it():
+    """GCSL commands the task goal itself: one step below it, a policy that steps north
+    reaches it at once, and that one command counts as reached (the share GEAR's and
+    HuGE's sweeps compare)."""
+    env = make_env("four_rooms")
+    env.reset(seed=0, options={"state": env.forward_goal - np.array([0.0, 0.05])})
+    cfg = ExplorationConfig(random_steps=20, epsilon=0.0)
+    out, carry, st = explore(env, 1, "task_goal", _AlwaysNorth(), None, None, 5.0, None, cfg,
+                             np.random.default_rng(0), ExplorerCarry())
+    assert out["success"].tolist() == [True] and st.goals_reached == 1
+    assert (st.subgoal_choices, st.subgoals_reached) == (1, 1)
+    assert st.as_metrics()["fraction_subgoals_reached"] == 1.0
+
+
 # ---- configuration -------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, message", [
     ({"method": "sac"}, "unknown method 'sac'; accepted: gear, gear-ar, huge, gcsl"),
