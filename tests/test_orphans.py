@@ -250,7 +250,7 @@ def test_a_normal_run_exits_0_prints_its_summary_and_leaves_nothing(gear):
 
 
 @scenario("sweep", "--envs", "four_rooms", "--methods", "gcsl", "--seeds", "0", "1", "--steps", "100", "--name", "tiny",
-          *TINY_RUN[8:], "--task-runner", "dask", "--dask-workers", "2")
+          *TINY_RUN[7:], "--task-runner", "dask", "--dask-workers", "2")
 def test_a_sweep_on_dask_reports_to_one_prefect_server_and_leaves_nothing(gear):
     assert gear.returncode() == 0, gear.log()
     assert "2 trained, 0 already finished" in gear.out.read_text()
