@@ -31,7 +31,7 @@ from typing import Callable, Iterator
 from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
-from prefect.futures import wait
+from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from gear_core.config import RunConfig
@@ -45,7 +45,6 @@ SWEEP_EXPERIMENT = "gear-sweeps"
 SWEEP_TAG = "gear.sweep"
 SWEEP_LABELER = "oracle"
 DEFAULT_PARALLEL = max(1, os.cpu_count() or 1)
-PROGRESS_POLL_S = 30.0  # how often a sweep looks for runs that ended, for its partial report
 REPORT_FILES = {"markdown": "results.md", "csv": "results.csv", "json": "results.json", "figure": "success_curves.png"}
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 _RUN_ID_MAX = 128  # infra.shards.RunStore's limit
@@ -255,30 +254,25 @@ def sweep_run(spec: SweepRunSpec) -> dict:
 
 
 def run_sweep_tasks(store: BlobStore, specs: list[SweepRunSpec],
-                    on_progress: Callable[[dict[str, dict]], None] | None = None,
-                    poll_s: float | None = None) -> list[dict]:
+                    on_progress: Callable[[dict[str, dict]], None] | None = None) -> list[dict]:
     """Each run's ``sweep_run`` result, in ``specs`` order. The runs to train are
     submitted to the flow's task runner; the runs already finished are read back by a
     ``sweep_run`` called in the flow's own process (no worker needed: a sweep whose runs
     are all finished starts no Dask cluster). While runs train, ``on_progress`` gets
-    the results so far (run id -> result) each time one more has ended (looked at every
-    ``poll_s`` seconds, default ``PROGRESS_POLL_S``). Once all have ended, raises RuntimeError naming the runs that
-    failed (the others are stored)."""
+    the results so far (run id -> result) each time one more has ended. Once all have
+    ended, raises RuntimeError naming the runs that failed (the others are stored)."""
     finished = {s.run_id for s in specs if run_is_finished(RunStore(store, s.run_id).read_state(), s.steps)}
     futures = {s.run_id: sweep_run.submit(s) for s in specs if s.run_id not in finished}
     states = {s.run_id: sweep_run(s, return_state=True) for s in specs if s.run_id in finished}
     results = {run_id: state.result() for run_id, state in states.items() if state.is_completed()}
-    pending, poll_s = dict(futures), PROGRESS_POLL_S if poll_s is None else poll_s
-    while pending:
-        done, _ = wait(list(pending.values()), timeout=poll_s)
-        ended = [run_id for run_id, future in pending.items() if future in done]
-        for run_id in ended:
-            future = pending.pop(run_id)
-            future.wait()  # ended: this only records its final state on the future
-            states[run_id] = future.state
-            if future.state.is_completed():
-                results[run_id] = future.result()
-        if ended and pending and on_progress is not None:
+    run_id_of = {future: run_id for run_id, future in futures.items()}
+    for future in as_completed(list(futures.values())):
+        future.wait()  # ended: this only records its final state on the future
+        run_id = run_id_of[future]
+        states[run_id] = future.state
+        if future.state.is_completed():
+            results[run_id] = future.result()
+        if len(states) < len(specs) and on_progress is not None:
             try:
                 on_progress(dict(results))
             except Exception as exc:  # noqa: BLE001 - a report that cannot be written must not stop the runs

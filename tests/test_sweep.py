@@ -48,7 +48,6 @@ def sweeps(prefect_harness, tmp_path_factory):
 
     with local_tracking_server(backend, default_artifact_root(backend)) as uri, pytest.MonkeyPatch.context() as mp:
         mp.setenv("GEAR_TORCH_THREADS", "1")  # the Dask workers inherit it: 2 runs share the 2 cores
-        mp.setattr("flows.sweep.PROGRESS_POLL_S", 1.0)
         mp.setattr("flows.sweep.write_partial_report", record_partial_report)
 
         def invoke():
@@ -113,10 +112,9 @@ def test_the_report_holds_the_tables_and_a_two_panel_figure(sweeps):
 
 
 def test_a_partial_report_is_written_each_time_a_run_ends_while_others_train(sweeps):
-    partial = sweeps["partial_reports"]  # 8 runs on 2 workers, looked at every second
-    assert len(partial) >= 3, len(partial)
+    partial = sweeps["partial_reports"]  # 8 runs on 2 workers: one report as each of the first 7 ends
     finished = [len(stored["rows"]) for _, stored in partial]
-    assert finished == sorted(set(finished)) and 1 <= finished[0] and finished[-1] <= 7, finished
+    assert finished == list(range(1, 8)), finished
     all_ids = {sweep_run_id(NAME, e, m, s) for e in ENVS for m in METHODS for s in SEEDS}
     for markdown, stored in partial:
         done = {r["run_id"] for r in stored["rows"]}
