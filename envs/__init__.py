@@ -48,12 +48,20 @@ def teleop_envs() -> list[str]:
     return [n for n in available_envs() if has_teleop(n)]
 
 
+_BUILTIN_LOADED = False
+
+
 def _load_builtin() -> None:
-    if _REGISTRY:
+    # a flag, not "is the registry empty": importing envs.mujoco_envs first registers the
+    # MuJoCo envs, and Four Rooms must still be registered after it
+    global _BUILTIN_LOADED
+    if _BUILTIN_LOADED:
         return
+    _BUILTIN_LOADED = True
     from envs.four_rooms import FourRoomsEnv
 
-    register("four_rooms", FourRoomsEnv)
+    if "four_rooms" not in _REGISTRY:
+        register("four_rooms", FourRoomsEnv)
     try:  # the MuJoCo benchmarks register themselves when their modules exist
         from envs import mujoco_envs  # noqa: F401
     except ImportError:

@@ -51,6 +51,7 @@ def test_the_run_is_killed_once_at_every_point_and_finishes(crashed):
     fired = [p for a in attempts for p in a["fired"]]
     assert sorted(fired) == sorted(CRASH_POINTS), (fired, crashed["log"][-3000:])
     assert [a["exit"] for a in attempts] == [-9] * len(CRASH_POINTS) + [0], crashed["log"][-3000:]
+    assert crashed["result"]["preimported"] > 100  # what the reference run imported lazily, imported before the forks
 
 
 def test_the_resumed_run_equals_the_run_left_alone(crashed):
