@@ -8,6 +8,7 @@ when git or the checkout is missing) and is safe to call anywhere: shards, label
 from __future__ import annotations
 
 import functools
+import re
 import subprocess
 from importlib import metadata
 from pathlib import Path
@@ -62,11 +63,24 @@ KEY_PACKAGES = ("torch", "numpy", "prefect", "mlflow", "mujoco", "gymnasium", "p
                 "opencv-python-headless", "boto3", "prefect-dask", "distributed")
 
 
+def _name_and_version(dist: metadata.Distribution) -> tuple[str, str]:
+    """A distribution's normalised name and version, from its ``.dist-info`` folder's
+    name when it has one (``name-version.dist-info``: no METADATA file to parse, a
+    second for 230 packages otherwise), else from its metadata."""
+    path = getattr(dist, "_path", None)
+    stem = getattr(path, "name", "")
+    base = stem[: -len(".dist-info")] if stem.endswith(".dist-info") else ""
+    if base.count("-") == 1:
+        name, version = base.split("-")
+        return re.sub(r"[-_.]+", "-", name).lower(), version
+    return re.sub(r"[-_.]+", "-", dist.metadata["Name"] or "").lower(), dist.version
+
+
 def package_versions(names: tuple[str, ...] | None = None) -> dict[str, str]:
     """``{distribution: version}`` of every installed distribution (or of ``names``;
     a missing one is left out), sorted by name."""
     if names is None:
-        found = {(d.metadata["Name"] or "").lower(): d.version for d in metadata.distributions()}
+        found = dict(_name_and_version(d) for d in metadata.distributions())
         return dict(sorted((k, v) for k, v in found.items() if k))
     out = {}
     for name in names:

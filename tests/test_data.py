@@ -409,3 +409,18 @@ def test_an_old_run_json_resumes_and_gains_the_description(prefect_harness, tmp_
     assert state["created_at"] == time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(mlflow_run.info.start_time / 1000))
     assert state["env_spec"]["state_names"] == ["x", "y"] and state["code_version"] == code_version()
     assert ctx.store.read_state() == state
+
+
+def test_package_versions_read_from_folder_names_match_each_packages_metadata():
+    """packages.txt's versions come from the ``name-version.dist-info`` folder names
+    (parsing 220 METADATA files took a second of every new run's start): the same
+    names and versions as the metadata itself, under PEP 503's normalised names."""
+    from importlib import metadata
+
+    from infra.provenance import package_versions
+
+    listed = package_versions()
+    expected = {re.sub(r"[-_.]+", "-", d.metadata["Name"] or "").lower(): d.version for d in metadata.distributions()}
+    expected.pop("", None)
+    assert listed == dict(sorted(expected.items())) and len(listed) > 100
+    assert listed["opencv-python-headless"] == metadata.version("opencv-python-headless")
