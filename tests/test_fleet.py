@@ -188,10 +188,11 @@ def test_a_run_uses_an_existing_cluster_given_by_address(prefect_harness, tmp_pa
     bin_dir = Path(sys.executable).parent
     log = open(tmp_path / "dask.log", "wb")
     procs = [subprocess.Popen([str(bin_dir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=log, stderr=log, start_new_session=True)]
+                               "--no-dashboard", "--preload", "flows.gear_flow"], stdout=log, stderr=log,
+                              start_new_session=True)]
     try:
         procs.append(subprocess.Popen([str(bin_dir / "dask"), "worker", address, "--nworkers", "1", "--nthreads", "1",
-                                       "--no-dashboard", "--host", "127.0.0.1"], stdout=log, stderr=log,
+                                       "--no-dashboard", "--host", "127.0.0.1", "--preload", "flows.gear_flow"], stdout=log, stderr=log,
                                       start_new_session=True, env=dict(os.environ, GEAR_TORCH_THREADS="1")))
         from distributed import Client
 
