@@ -28,6 +28,7 @@ $(STAMP): pyproject.toml requirements.lock Makefile
 	$(PY) -m pip install --quiet $(UV_PIN) 2>&1 | grep -v "is ignored: it is neither" || true
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --compile-bytecode --python $(PY) -r requirements.lock
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) --no-deps -e .
+	$(PY) -m compileall -q -j 0 $(VENV)/lib/python3.11/site-packages >/dev/null 2>&1 || true  # an older venv's packages too (uv compiles only what it installs)
 	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3"
 	MLFLOW_LOGGING_LEVEL=WARNING $(PY) -c "from infra.tracking import empty_store_template; empty_store_template()"
 	touch $(STAMP)

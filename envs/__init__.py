@@ -7,6 +7,7 @@ Importing ``envs`` also registers every env with Gymnasium (``GYMNASIUM_IDS``), 
 
 from __future__ import annotations
 
+import threading
 from typing import Callable
 
 from envs.base import EnvSpec, GoalEnv
@@ -49,23 +50,28 @@ def teleop_envs() -> list[str]:
 
 
 _BUILTIN_LOADED = False
+_BUILTIN_LOCK = threading.RLock()
 
 
 def _load_builtin() -> None:
     # a flag, not "is the registry empty": importing envs.mujoco_envs first registers the
-    # MuJoCo envs, and Four Rooms must still be registered after it
+    # MuJoCo envs, and Four Rooms must still be registered after it; set once the
+    # imports are done, under a lock (a sweep's runs on threads ask at the same time)
     global _BUILTIN_LOADED
     if _BUILTIN_LOADED:
         return
-    _BUILTIN_LOADED = True
-    from envs.four_rooms import FourRoomsEnv
+    with _BUILTIN_LOCK:
+        if _BUILTIN_LOADED:
+            return
+        from envs.four_rooms import FourRoomsEnv
 
-    if "four_rooms" not in _REGISTRY:
-        register("four_rooms", FourRoomsEnv)
-    try:  # the MuJoCo benchmarks register themselves when their modules exist
-        from envs import mujoco_envs  # noqa: F401
-    except ImportError:
-        pass
+        if "four_rooms" not in _REGISTRY:
+            register("four_rooms", FourRoomsEnv)
+        try:  # the MuJoCo benchmarks register themselves when their modules exist
+            from envs import mujoco_envs  # noqa: F401
+        except ImportError:
+            pass
+        _BUILTIN_LOADED = True
 
 
 # gear name -> (Gymnasium id, entry point, episode length: the env's own spec_.episode_length,

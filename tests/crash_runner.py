@@ -67,7 +67,7 @@ def preimport(modules_file: str) -> int:
         try:
             importlib.import_module(name)
             count += 1
-        except BaseException:  # noqa: BLE001 - a private or platform-only module: the child imports it itself
+        except (Exception, SystemExit):  # a private or platform-only module: the child imports it itself
             pass
     return count
 
