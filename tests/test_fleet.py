@@ -196,8 +196,8 @@ def test_a_run_uses_an_existing_cluster_given_by_address(prefect_harness, tmp_pa
                                       start_new_session=True, env=dict(os.environ, GEAR_TORCH_THREADS="1")))
         from distributed import Client
 
-        with Client(address, timeout="60s") as client:
-            client.wait_for_workers(1, timeout=60)
+        with Client(address, timeout="180s") as client:  # both import gear first (--preload): slow on a busy machine
+            client.wait_for_workers(1, timeout=180)
             runner = make_task_runner("dask", dask_address=address)
             summary = gear_run_flow.with_options(task_runner=runner)(
                 steps=800, seed=6, data_dir=str(tmp_path / "data"), run_id="on-cluster", overrides=_overrides())
