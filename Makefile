@@ -15,10 +15,11 @@ export PREFECT_LOGGING_LEVEL ?= WARNING
 # Installs are locked: requirements.lock pins every package (torch as the CPU wheel on
 # this machine's disk, /opt/wheels), so two fresh clones get the same versions. uv installs
 # it (about 30 s here, against pip's ~6 min for the unlocked resolve); `make lock`
-# writes it again after a change of pyproject.toml's dependencies. Packages are installed
-# with their bytecode compiled (uv's --compile-bytecode; this machine sets
-# PYTHONDONTWRITEBYTECODE=1, so nothing is cached at run time): without it every process
-# compiles torch, prefect and mlflow from source again, 28 s to import gear's flow against 11 s.
+# writes it again after a change of pyproject.toml's dependencies. Then every package's
+# bytecode is compiled, once (this machine sets PYTHONDONTWRITEBYTECODE=1, so nothing is
+# cached at run time): without it every process compiles torch, prefect and mlflow from
+# source again, 28 s to import gear's flow against 11 s. compileall rather than uv's
+# --compile-bytecode, which compiles only what uv installs, not an older venv's packages.
 TORCH_WHEEL := /opt/wheels/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl
 UV := $(VENV)/bin/uv
 UV_PIN := uv==0.13.15
@@ -26,9 +27,9 @@ UV_PIN := uv==0.13.15
 $(STAMP): pyproject.toml requirements.lock Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet $(UV_PIN) 2>&1 | grep -v "is ignored: it is neither" || true
-	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --compile-bytecode --python $(PY) -r requirements.lock
+	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) -r requirements.lock
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) --no-deps -e .
-	$(PY) -m compileall -q -j 0 $(VENV)/lib/python3.11/site-packages >/dev/null 2>&1 || true  # an older venv's packages too (uv compiles only what it installs)
+	$(PY) -m compileall -q -j 0 $(VENV)/lib/python3.11/site-packages >/dev/null 2>&1 || true
 	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3"
 	MLFLOW_LOGGING_LEVEL=WARNING $(PY) -c "from infra.tracking import empty_store_template; empty_store_template()"
 	touch $(STAMP)

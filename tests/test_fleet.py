@@ -192,8 +192,9 @@ def test_a_run_uses_an_existing_cluster_given_by_address(prefect_harness, tmp_pa
                               start_new_session=True)]
     try:
         procs.append(subprocess.Popen([str(bin_dir / "dask"), "worker", address, "--nworkers", "1", "--nthreads", "1",
-                                       "--no-dashboard", "--host", "127.0.0.1", "--preload", "flows.gear_flow"], stdout=log, stderr=log,
-                                      start_new_session=True, env=dict(os.environ, GEAR_TORCH_THREADS="1")))
+                                       "--no-dashboard", "--host", "127.0.0.1", "--preload", "flows.gear_flow"],
+                                      stdout=log, stderr=log, start_new_session=True,
+                                      env=dict(os.environ, GEAR_TORCH_THREADS="1")))
         from distributed import Client
 
         with Client(address, timeout="180s") as client:  # both import gear first (--preload): slow on a busy machine

@@ -152,11 +152,12 @@ def test_v0_keeps_the_old_gap_for_data_stored_then():
 def test_four_rooms_is_registered_when_the_mujoco_envs_were_imported_first():
     """Registration is lazy; importing ``envs.mujoco_envs`` first (which registers the
     MuJoCo envs) once left Four Rooms out of the registry: `unknown env 'four_rooms'`."""
+    import os
     import subprocess
     import sys
 
     code = "import envs.mujoco_envs, envs; print(','.join(envs.available_envs())); envs.make_env('four_rooms')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         env=dict(__import__("os").environ, MUJOCO_GL="egl"))
+                         env=dict(os.environ, MUJOCO_GL="egl"))
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().split(",") == ["four_rooms", "kitchen", "locobot", "pusher"]
