@@ -204,7 +204,7 @@ def ppo_update(policy: PPOGoalPolicy, optimizer_state: dict | None, env, data: R
 
 def _ppo_update(policy, optimizer_state, env, data: Rollouts, config: PPOConfig, seed: int):
     from stable_baselines3 import PPO
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
 
     n = len(data.actions)
     with warnings.catch_warnings():  # a round's rows rarely divide by the minibatch: the last one is short, as meant
@@ -217,7 +217,9 @@ def _ppo_update(policy, optimizer_state, env, data: Rollouts, config: PPOConfig,
     model.policy.load_state_dict(policy.state_dict())
     if optimizer_state:
         model.policy.optimizer.load_state_dict(optimizer_state)
-    model.set_logger(configure(folder=None, format_strings=[]))
+    # a logger that writes nothing: SB3's configure() would make an empty tempdir/SB3-<time>
+    # folder at every update (tens of thousands over a long run)
+    model.set_logger(Logger(folder=None, output_formats=[]))
     obs = policy.encoder(data.states, data.goals)
     next_obs = policy.encoder(data.next_states, data.goals)
     model.policy.set_training_mode(False)

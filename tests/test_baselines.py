@@ -2,6 +2,9 @@
 Preferences, VICE and FBRL, each PPO (stable-baselines3) on its own reward, through the
 same Prefect DAG, shards, MLflow run and evaluation."""
 
+import os
+import tempfile
+
 import numpy as np
 import pytest
 
@@ -167,9 +170,12 @@ def test_the_goal_command_env_passes_sb3s_checks_and_never_resets_the_robot():
     assert np.allclose(env.env.goal, env.env.backward_goal)
 
 
-def test_a_ppo_update_raises_the_probability_of_the_rewarded_action():
+def test_a_ppo_update_raises_the_probability_of_the_rewarded_action(tmp_path, monkeypatch):
     """One-step episodes where action 3 pays 1 and every other 0: three on-policy
-    updates through SB3's PPO take its probability from about 1/9 to above 0.4."""
+    updates through SB3's PPO take its probability from about 1/9 to above 0.4, and
+    leave nothing in the temporary folder (SB3's default logger makes one a call)."""
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # gettempdir() reads TMPDIR again
     env = make_env("four_rooms")
     spec = env.spec_
     config = PPOConfig(hidden=(32, 32), lr=3e-3, n_epochs=5, batch_size=64, ent_coef=0.0)
@@ -193,6 +199,7 @@ def test_a_ppo_update_raises_the_probability_of_the_rewarded_action():
         metrics, optimizer = ppo_update(policy, optimizer, GoalCommandEnv(env), data, config, seed=k)
         assert metrics["ppo_terminal"] == 256 and np.isfinite(metrics["ppo_value_loss"])
     assert before < 0.2 and p_rewarded() > 0.4
+    assert [f for f in os.listdir(tmp_path) if f.startswith("SB3-")] == []  # (torch keeps one cache folder there)
 
 
 def test_ppo_updates_in_threads_side_by_side_match_one_alone_and_leave_the_global_generators():
