@@ -15,21 +15,24 @@ export PREFECT_LOGGING_LEVEL ?= WARNING
 # Installs are locked: requirements.lock pins every package (torch as the CPU wheel on
 # this machine's disk, /opt/wheels), so two fresh clones get the same versions. uv installs
 # it (about 30 s here, against pip's ~6 min for the unlocked resolve); `make lock`
-# writes it again after a change of pyproject.toml's dependencies. Then every package's
-# bytecode is compiled, once (this machine sets PYTHONDONTWRITEBYTECODE=1, so nothing is
-# cached at run time): without it every process compiles torch, prefect and mlflow from
-# source again, 28 s to import gear's flow against 11 s. compileall rather than uv's
-# --compile-bytecode, which compiles only what uv installs, not an older venv's packages.
+# writes it again after a change of pyproject.toml's dependencies. Then the bytecode of
+# what gear's processes import is written, once (scripts/warm_bytecode.py, two processes
+# side by side): this machine sets PYTHONDONTWRITEBYTECODE=1 and uv installs without
+# bytecode, so otherwise every process compiles torch, prefect and mlflow from source
+# again, 28 s to import gear's flow against 11 s. (compileall over site-packages did the
+# same with 2.2 times the CPU: it compiles all 24,700 files.) The recipes below also clear
+# PYTHONDONTWRITEBYTECODE, so what a test or run imports beyond that is cached once.
+export PYTHONDONTWRITEBYTECODE :=
 TORCH_WHEEL := /opt/wheels/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl
 UV := $(VENV)/bin/uv
 UV_PIN := uv==0.13.15
 
-$(STAMP): pyproject.toml requirements.lock Makefile
+$(STAMP): pyproject.toml requirements.lock Makefile scripts/warm_bytecode.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet $(UV_PIN) 2>&1 | grep -v "is ignored: it is neither" || true
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) -r requirements.lock
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) --no-deps -e .
-	$(PY) -m compileall -q -j 0 $(VENV)/lib/python3.11/site-packages >/dev/null 2>&1 || true
+	$(PY) scripts/warm_bytecode.py
 	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3"
 	MLFLOW_LOGGING_LEVEL=WARNING $(PY) -c "from infra.tracking import empty_store_template; empty_store_template()"
 	touch $(STAMP)

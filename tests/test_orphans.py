@@ -221,15 +221,6 @@ def test_sigkill_of_the_gear_pid_takes_the_prefect_server_down(gear):
     assert "the supervising process is gone" in gear.log()  # the CLI's own watch did it: nobody else was left
 
 
-@scenario(*TINY_RUN, "--task-runner", "dask", "--dask-workers", "1", when=(PREFECT_SERVER, DASK_WORKER), then=_kill_cli)
-def test_sigkill_of_the_cli_with_dask_workers_ends_gear_like_it_and_leaves_nothing(gear):
-    # the server and the worker, orphaned, went to gear (a subreaper), which killed them;
-    # gear then dies of the signal its CLI died of: a shell's $? reads 128 + 9 = 137
-    assert gear.returncode() == -signal.SIGKILL
-    assert gear.seen(PREFECT_SERVER) and gear.seen(DASK_WORKER)
-    gear.assert_nothing_left()
-
-
 @scenario(*TINY_RUN, when=(PREFECT_SERVER,), then=_term_gear)
 def test_sigterm_of_the_gear_pid_stops_the_run_and_everything_it_started(gear):
     code = gear.returncode()
@@ -249,11 +240,32 @@ def test_a_normal_run_exits_0_prints_its_summary_and_leaves_nothing(gear):
     gear.assert_nothing_left()
 
 
-@scenario("sweep", "--envs", "four_rooms", "--methods", "gcsl", "--seeds", "0", "1", "--steps", "100", "--name", "tiny",
-          *TINY_RUN[7:], "--task-runner", "dask", "--dask-workers", "2")
-def test_a_sweep_on_dask_reports_to_one_prefect_server_and_leaves_nothing(gear):
-    assert gear.returncode() == 0, gear.log()
-    assert "2 trained, 0 already finished" in gear.out.read_text()
+SWEEP_RUNS = ("sweep-tiny-four_rooms-gcsl-s0", "sweep-tiny-four_rooms-gcsl-s1")
+
+
+def _kill_cli_once_both_runs_collected(g: Gear) -> None:
+    """SIGKILL of the CLI once each Dask worker's run has written its first shard: by
+    then each worker has reported its flow and task runs to a Prefect API (the CLI's
+    server, or one it started of its own, which the tree would show)."""
+    data = Path(g.out).parent / "data" / "runs"
+    deadline = time.monotonic() + END_TIMEOUT_S
+    while not all(list((data / run / "trajectories").glob("shard-*.parquet")) for run in SWEEP_RUNS):
+        if g.proc.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"the sweep's runs wrote no shard of each before gear ended or {END_TIMEOUT_S} s: "
+                                 f"{g.log()}")
+        g.record()
+        time.sleep(0.1)
+    g.record()
+    _kill_cli(g)
+
+
+@scenario("sweep", "--envs", "four_rooms", "--methods", "gcsl", "--seeds", "0", "1", "--steps", "200", "--name", "tiny",
+          *TINY_RUN[7:], "--task-runner", "dask", "--dask-workers", "2", when=(PREFECT_SERVER, DASK_WORKER),
+          then=_kill_cli_once_both_runs_collected)
+def test_sigkill_of_the_cli_during_a_sweep_on_dask_ends_gear_like_it_and_leaves_nothing(gear):
+    # the server and the workers, orphaned, went to gear (a subreaper), which killed them;
+    # gear then dies of the signal its CLI died of: a shell's $? reads 128 + 9 = 137
+    assert gear.returncode() == -signal.SIGKILL, gear.log()
     assert len(gear.seen(DASK_WORKER)) >= 2
     servers = gear.seen(PREFECT_SERVER)  # the workers report to the CLI's server, not one each of their own
     assert len(servers) == 1, [gear.commands[pid][:160] for pid in servers]

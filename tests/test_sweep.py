@@ -22,7 +22,7 @@ NAME = "tiny"
 
 def _tiny() -> dict:
     return _overrides() | {"round_steps": 150, "warmup_steps": 150, "labels_per_round": 20,
-                           "eval_every_rounds": 1, "eval_episodes": 2}
+                           "eval_every_rounds": 1, "eval_episodes": 2, "eval_video_frames": 0}  # videos: test_flow
 
 
 def _gear_run_flow_runs() -> int:
