@@ -33,7 +33,6 @@ $(STAMP): pyproject.toml requirements.lock Makefile scripts/warm_bytecode.py
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) -r requirements.lock
 	VIRTUAL_ENV=$(abspath $(VENV)) $(UV) pip install --quiet --python $(PY) --no-deps -e .
 	$(PY) scripts/warm_bytecode.py
-	$(PY) -c "import torch, prefect, mlflow, mujoco, gymnasium, pandas, pyarrow, cv2, boto3"
 	MLFLOW_LOGGING_LEVEL=WARNING $(PY) -c "from infra.tracking import empty_store_template; empty_store_template()"
 	touch $(STAMP)
 

@@ -7,7 +7,8 @@ to import gear's flow against 11 s. `compileall` over site-packages did it too, 
 compiles all 24,700 files (moto's, sympy's, OpenGL's, the packages' own tests) for about
 190 s of CPU; importing what the processes import compiles only those. The Makefile also
 clears PYTHONDONTWRITEBYTECODE for its recipes, so anything imported later that is not
-listed here is compiled and cached on first use.
+listed here is compiled and cached on first use. A package gear cannot run without
+(REQUIRED) that does not import fails the step, and so the install.
 
 Run by `make install` (the venv's python): `python scripts/warm_bytecode.py`.
 """
@@ -30,11 +31,11 @@ PROJECT_PACKAGES = ("gear_core", "envs", "infra", "tasks", "flows", "gear_testin
 # imported side by side in two processes (the 2 cores), then gear's own modules
 GROUPS = {
     "learning": ("torch", "torch._dynamo", "torch.optim", "stable_baselines3", "mujoco", "gymnasium", "cv2",
-                 "matplotlib.pyplot", "playwright.sync_api", "pytest", "xdist"),
+                 "matplotlib.pyplot", "pandas", "pyarrow.parquet", "boto3", "moto.server", "playwright.sync_api",
+                 "pytest", "xdist"),
     "services": ("prefect", "prefect.server.api.server", "prefect.testing.utilities", "prefect_dask", "mlflow",
                  "mlflow.server", "mlflow.server.fastapi_app", "mlflow.pyfunc", "distributed",
-                 "distributed.cli.dask_scheduler", "distributed.cli.dask_worker", "pandas", "pyarrow.parquet", "boto3",
-                 "fastapi", "uvicorn", "moto.server", "psutil"),
+                 "distributed.cli.dask_scheduler", "distributed.cli.dask_worker", "fastapi", "uvicorn", "psutil"),
 }
 
 
@@ -45,6 +46,9 @@ def project_modules() -> list[str]:
         for info in pkgutil.walk_packages([str(ROOT / package)], prefix=f"{package}."):
             names.append(info.name)
     return names
+
+
+REQUIRED = ("torch", "prefect", "mlflow", "mujoco", "gymnasium", "pandas", "pyarrow.parquet", "cv2", "boto3")
 
 
 def import_all(names) -> list[str]:
@@ -66,7 +70,8 @@ def main(argv: list[str]) -> int:
         failed = import_all(GROUPS[argv[1]])
         if failed:
             print(f"not importable here: {', '.join(failed)}")
-        return 0
+        broken = [f for f in failed if f.split(" ")[0] in REQUIRED]
+        return 1 if broken else 0  # the install is broken: make stops here
     started = time.perf_counter()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     groups = [subprocess.Popen([sys.executable, __file__, "--group", g], env=env) for g in GROUPS]
