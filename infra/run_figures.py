@@ -59,7 +59,7 @@ def success_curve_png(title: str, sampled: Sequence[Point], low: Sequence[Point]
     ax.grid(True, alpha=0.3)
     ax.xaxis.set_major_formatter(env_steps_formatter())
     ax.legend(loc="lower right", fontsize=9, frameon=True)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.12, top=0.92)  # fixed margins: tight_layout draws it twice
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     return buf.getvalue()
