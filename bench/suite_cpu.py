@@ -6,7 +6,7 @@ The suite is CPU-bound on this 2-core machine (about 1.8 cores busy on average),
 wall time follows the CPU its processes burn; this says which to cut.
 
     .venv/bin/python bench/suite_cpu.py                 # clones this checkout's HEAD
-    .venv/bin/python bench/suite_cpu.py --pytest-args "--durations=30" --top 20
+    .venv/bin/python bench/suite_cpu.py --pytest-args=--durations=30 --top 20  # "=": the value starts with --
 
 Processes that live less than a sampling interval are missed (their CPU is small).
 """
