@@ -23,6 +23,9 @@ import threading
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from infra.process_guard import descendants  # noqa: E402
+
 TICK = os.sysconf("SC_CLK_TCK")
 # (needle in the command line, kind), first match wins
 KINDS = [
@@ -50,42 +53,33 @@ def kind_of(command: str) -> str:
     return next((kind for needle, kind in KINDS if needle in command), "other: " + command[:60])
 
 
-def read_proc(pid: str) -> tuple[int, int, float, str] | None:
-    """(ppid, start time, CPU seconds, command line) of a process, None once it is gone."""
+def cpu_and_command(pid: int) -> tuple[float, str] | None:
+    """(CPU seconds, command line) of a process, None once it is gone."""
     try:
         data = Path(f"/proc/{pid}/stat").read_bytes()
         command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
     except OSError:
         return None
     fields = data[data.rindex(b")") + 2:].split()
-    return int(fields[1]), int(fields[19]), (int(fields[11]) + int(fields[12])) / TICK, command
+    return (int(fields[11]) + int(fields[12])) / TICK, command
 
 
 class Sampler(threading.Thread):
-    """Every process below ``root`` (by parent, as first seen), its last CPU reading."""
+    """Every process below ``root`` (the supervisor's own /proc walk), its last CPU reading."""
 
     def __init__(self, root: int, interval_s: float = 0.25):
         super().__init__(daemon=True)
         self.root, self.interval_s = root, interval_s
-        self.seen: dict[tuple[int, int], list] = {}  # (pid, start) -> [command, cpu s, ppid]
+        self.seen: dict[tuple[int, int], list] = {}  # (pid, start time) -> [command, cpu s]
         self.stop = threading.Event()
 
     def run(self) -> None:
-        below = {self.root}
         while not self.stop.is_set():
-            for name in os.listdir("/proc"):
-                if not name.isdigit():
-                    continue
-                got = read_proc(name)
-                if got is None:
-                    continue
-                ppid, start, cpu, command = got
-                pid = int(name)
-                if pid in below or ppid in below:
-                    below.add(pid)
-                    entry = self.seen.setdefault((pid, start), [command, cpu, ppid])
-                    entry[1] = cpu
-                    entry[0] = entry[0] or command
+            for pid, (_, start) in descendants(self.root).items():
+                got = cpu_and_command(pid)
+                if got is not None:
+                    entry = self.seen.setdefault((pid, start), [got[1], got[0]])
+                    entry[0], entry[1] = entry[0] or got[1], got[0]
             self.stop.wait(self.interval_s)
 
 
@@ -112,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         sampler.join()
         tail = (Path(tmp) / "make-test.log").read_text(errors="replace").strip().splitlines()[-3:]
     by_kind, count = collections.Counter(), collections.Counter()
-    for command, cpu, _ in sampler.seen.values():
+    for command, cpu in sampler.seen.values():
         by_kind[kind_of(command)] += cpu
         count[kind_of(command)] += 1
     total = sum(by_kind.values())
@@ -123,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     for kind, cpu in by_kind.most_common():
         print(f"| {kind} | {cpu:.0f} | {cpu / total:.0%} | {count[kind]} |")
     print(f"\nheaviest {args.top} processes:")
-    for command, cpu, _ in sorted(sampler.seen.values(), key=lambda e: -e[1])[:args.top]:
+    for command, cpu in sorted(sampler.seen.values(), key=lambda e: -e[1])[:args.top]:
         print(f"  {cpu:6.1f} s  {command[:140]}")
     return code
 

@@ -16,7 +16,6 @@ Run by `make install` (the venv's python): `python scripts/warm_bytecode.py`.
 from __future__ import annotations
 
 import importlib
-import os
 import pkgutil
 import subprocess
 import sys
@@ -37,6 +36,8 @@ GROUPS = {
                  "mlflow.server", "mlflow.server.fastapi_app", "mlflow.pyfunc", "distributed",
                  "distributed.cli.dask_scheduler", "distributed.cli.dask_worker", "fastapi", "uvicorn", "psutil"),
 }
+# a package gear cannot run without: failing to import it fails the install
+REQUIRED = ("torch", "prefect", "mlflow", "mujoco", "gymnasium", "pandas", "pyarrow.parquet", "cv2", "boto3")
 
 
 def project_modules() -> list[str]:
@@ -46,9 +47,6 @@ def project_modules() -> list[str]:
         for info in pkgutil.walk_packages([str(ROOT / package)], prefix=f"{package}."):
             names.append(info.name)
     return names
-
-
-REQUIRED = ("torch", "prefect", "mlflow", "mujoco", "gymnasium", "pandas", "pyarrow.parquet", "cv2", "boto3")
 
 
 def import_all(names) -> list[str]:
@@ -73,8 +71,7 @@ def main(argv: list[str]) -> int:
         broken = [f for f in failed if f.split(" ")[0] in REQUIRED]
         return 1 if broken else 0  # the install is broken: make stops here
     started = time.perf_counter()
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    groups = [subprocess.Popen([sys.executable, __file__, "--group", g], env=env) for g in GROUPS]
+    groups = [subprocess.Popen([sys.executable, __file__, "--group", g]) for g in GROUPS]  # each writes its own
     codes = [p.wait() for p in groups]
     failed = import_all(project_modules())
     print(f"bytecode written for {len(sys.modules)} modules of gear and more of its stack in "

@@ -6,10 +6,10 @@ The uninterrupted reference run (a child too) writes down the modules it importe
 driver imports them before it forks the crashing children, so that what a run imports
 lazily (torch's compiler stack on the first optimiser, MLflow's SQL store, matplotlib)
 is not imported again by every child. Each child runs the real ``gear`` command line
-(``flows.cli.main``) and is killed by the crash point it reaches (``infra.crash_points``: SIGKILL, no cleanup); the next
-child resumes the run from what the killed one left in storage and MLflow. The driver
-only forks and waits: it has run nothing itself, so no child inherits any state but
-the imported modules.
+(``flows.cli.main``) and is killed by the crash point it reaches (``infra.crash_points``:
+SIGKILL, no cleanup); the next child resumes the run from what the killed one left in
+storage and MLflow. The driver only forks and waits: it has run nothing itself, so no
+child inherits any state but the imported modules.
 
     python -m tests.crash_runner --out result.json --once-dir DIR --points a,b,c \\
         --reference-args "run ... --data-dir REF" -- run ... --data-dir CRASHED
