@@ -39,6 +39,12 @@ def env_spec(name: str) -> EnvSpec:
     return spec if isinstance(spec, EnvSpec) else make_env(name).spec_
 
 
+def jitter_check(name: str):
+    """Env ``name``'s check of jittered training states (``GoalEnv.jitter_keeps``), or None."""
+    _load_builtin()
+    return getattr(_REGISTRY.get(name), "jitter_keeps", None)
+
+
 def has_teleop(name: str) -> bool:
     """Whether env ``name`` has a teleoperation script (demonstrations for a warm start)."""
     _load_builtin()
@@ -103,4 +109,4 @@ def _register_gymnasium_ids() -> None:
 
 _register_gymnasium_ids()
 
-__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "jitter_check", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]

@@ -185,6 +185,10 @@ class GoalEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     spec_: EnvSpec
+    # the policy's jitter check (``jitter_keeps(states, actions, jittered) -> bool mask``,
+    # a pure function of arrays): whether each stored move means the same from its
+    # jittered state; None: every jittered state is kept (envs without state_jitter)
+    jitter_keeps = None
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__()

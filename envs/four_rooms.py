@@ -140,6 +140,10 @@ class FourRoomsEnv(GoalEnv):
 
     label_legend = (("Robot", "blue dot"), ("Goal", "green ring"))
 
+    @staticmethod
+    def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
+        return jitter_keeps(states, actions, jittered)  # the module's function (GoalEnv.jitter_keeps)
+
 
 def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS) -> np.ndarray:
     """One step with wall sliding: try the full move, else each axis alone, else stay."""
@@ -150,6 +154,35 @@ def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS)
         if not segments_block(pos[None], target[None], walls, touching=True)[0]:
             return target
     return pos.copy()
+
+
+def moves(pos: np.ndarray, deltas: np.ndarray, walls: np.ndarray = BLOCKING_WALLS) -> np.ndarray:
+    """``move`` for many positions at once: row i moves ``pos[i]`` by ``deltas[i]``."""
+    pos, deltas = np.atleast_2d(np.asarray(pos, dtype=np.float64)), np.atleast_2d(np.asarray(deltas, dtype=np.float64))
+    out = pos.copy()
+    pending = deltas.any(axis=1)
+    for d in (deltas, deltas * (1.0, 0.0), deltas * (0.0, 1.0)):
+        rows = np.flatnonzero(pending & d.any(axis=1))
+        if not len(rows):
+            continue
+        target = np.clip(pos[rows] + d[rows], -BOUND, BOUND)
+        free = ~segments_block(pos[rows], target, walls, touching=True)
+        out[rows[free]] = target[free]
+        pending[rows[free]] = False
+    return out
+
+
+def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
+    """Whether each stored move (``states[i]``, ``actions[i]``) means the same from its
+    jittered state: no wall lies between the two, and the move displaces the robot by
+    the same amount from both (so a state moved past a door's corner, where the stored
+    move would now slide or stop, or to a wall's other side, where the way to a goal is
+    another, is not trained on as if it were the stored one)."""
+    states, jittered = np.atleast_2d(states), np.atleast_2d(jittered)
+    deltas = ACTION_DELTAS[np.asarray(actions, dtype=np.int64)]
+    same_side = ~segments_block(states, jittered, BLOCKING_WALLS, touching=True)
+    same_move = np.all(np.abs((moves(states, deltas) - states) - (moves(jittered, deltas) - jittered)) < 1e-9, axis=1)
+    return same_side & same_move
 
 
 def _marks(size: int) -> tuple[int, int, int]:

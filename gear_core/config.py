@@ -73,7 +73,11 @@ class PolicyConfig:
     (state units, every dimension) before the policy sees it, the action kept: on a grid
     world the stored states all lie on the grid of one step, while evaluation starts
     from rho_0's noise off it (0: off; None, the default: the env's ``state_jitter``,
-    0.05 on Four Rooms and 0 elsewhere)."""
+    0.05 on Four Rooms and 0 elsewhere).
+    jitter_checked: a jittered state is trained on only where the env's check
+    (``GoalEnv.jitter_keeps``) says the stored move means the same from it (on Four
+    Rooms: no wall in between, the same displacement); the others train at the stored
+    state. Off, or for an env without a check: every jittered state is kept."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -89,6 +93,7 @@ class PolicyConfig:
     erase_loops: bool = True
     relabel_within_episode: bool = False
     state_jitter: float | None = None
+    jitter_checked: bool = True
 
     def __post_init__(self) -> None:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
@@ -314,7 +319,7 @@ class ClassifierConfig:
 # before them: a resumed run keeps its behaviour (a new run gets the dataclass default).
 LEGACY_VALUES: dict[str, dict] = {
     "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False,
-               "state_jitter": 0.0},
+               "state_jitter": 0.0, "jitter_checked": False},
     "exploration": {"keep_blocked": False},
 }
 

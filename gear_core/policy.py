@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import nn
@@ -88,7 +90,9 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                  next_states: np.ndarray, stream_ids: np.ndarray, config: PolicyConfig,
                  rng: np.random.Generator, ema: GoalPolicy | None = None,
                  teleop: np.ndarray | None = None, blocked_states: np.ndarray | None = None,
-                 blocked_actions: np.ndarray | None = None) -> dict[str, float]:
+                 blocked_actions: np.ndarray | None = None,
+                 jitter_keeps: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
+                 ) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
     ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
@@ -99,11 +103,14 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     each with a goal drawn from ``next_states``. Returns the mean loss and the accuracy
     on the last batches and, with blocked steps, the mean probability the policy gave
     the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
-    (the moving average with ``ema``) on up to 512 of them, whatever the weight."""
+    (the moving average with ``ema``) on up to 512 of them, whatever the weight. With
+    ``config.state_jitter`` > 0 and ``jitter_keeps`` (states, actions, jittered states ->
+    bool mask), a jittered state the mask refuses is trained at its stored state
+    (``policy_jitter_kept``: the share kept)."""
     ends = stream_ends(stream_ids)
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
-    erased = []
+    erased, kept = [], []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
     if use_blocked:
@@ -125,7 +132,12 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         t1_t = torch.as_tensor(t1)
         x = s_t[t1_t]
         if jitter > 0:
-            x = x + torch.as_tensor(rng.uniform(-jitter, jitter, size=tuple(x.shape)), dtype=x.dtype)
+            noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
+            if jitter_keeps is not None:
+                ok = np.asarray(jitter_keeps(states[t1], actions[t1], states[t1] + noise), dtype=bool)
+                noise[~ok] = 0.0
+                kept.append(float(ok.mean()))
+            x = x + torch.as_tensor(noise, dtype=x.dtype)
         if use_blocked:  # one forward pass for both terms
             b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
             g = torch.as_tensor(rng.integers(0, len(ns_t), size=config.blocked_batch_size))
@@ -151,6 +163,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     out = {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
     if erased:
         out["policy_loops_erased"] = float(np.mean(erased))  # share of the pairs whose t1 moved on
+    if kept:
+        out["policy_jitter_kept"] = float(np.mean(kept))
     if blocked_p:
         out["policy_blocked_prob"] = float(np.mean(blocked_p[-k:]))
     if blocked_actions is not None and len(blocked_actions) and len(next_states):

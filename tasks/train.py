@@ -16,6 +16,7 @@ import torch
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from envs import jitter_check
 from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
 from gear_core.relabel import episode_streams, remove_stationary
@@ -72,7 +73,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     states, actions, next_states, streams, teleop = rows
     policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
-                         teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked])
+                         teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
+                         jitter_keeps=jitter_check(c.env) if c.policy.jitter_checked else None)
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))
     metrics["time_train_policy_s"] = time.perf_counter() - started
