@@ -168,3 +168,60 @@ def test_loop_erased_relabelling_takes_the_way_out_of_a_detour(erase):
         assert greedy == 1 and metrics["policy_loops_erased"] > 0.2
     else:  # plain hindsight: W, into a loop that a greedy policy never leaves
         assert greedy == 5 and "policy_loops_erased" not in metrics
+
+
+def test_four_rooms_moves_many_at_once_as_one_at_a_time():
+    from envs.four_rooms import ACTION_DELTAS, move, moves
+
+    rng = np.random.default_rng(3)
+    grid = np.round(rng.uniform(-0.6, 0.6, (1500, 2)) / 0.05) * 0.05  # on the grid: walls and door corners met exactly
+    pos = np.concatenate([grid, rng.uniform(-0.6, 0.6, (1500, 2))])
+    act = rng.integers(0, 9, len(pos))
+    one_by_one = np.array([move(p, ACTION_DELTAS[a]) for p, a in zip(pos, act)])
+    np.testing.assert_array_equal(moves(pos, ACTION_DELTAS[act]), one_by_one)
+    assert (np.abs(one_by_one - pos).sum(1) < 1e-12).sum() > 100  # blocked moves are among them
+
+
+def test_a_jittered_state_is_kept_only_where_the_stored_move_means_the_same():
+    """Four Rooms' check, by hand: across the wall y = 0 (top-right room above, bottom-right
+    below), no; on the same side, yes; past a door's corner, where the stored W now runs
+    into the wall x = 0, no; at the arena's edge, where E is clipped shorter, no."""
+    from envs import jitter_check
+
+    keeps = jitter_check("four_rooms")
+    N, W, E = 3, 5, 1
+    cases = [  # (stored state, action, jittered state, kept)
+        ((0.20, -0.05), E, (0.20, 0.01), False),   # the jitter crosses the wall y = 0
+        ((0.20, -0.05), E, (0.21, -0.01), True),   # below it still, E moves 0.05 from both
+        ((0.05, 0.20), W, (0.03, 0.19), False),    # the door corner: W through the door, below it W is blocked
+        ((0.05, 0.25), W, (0.03, 0.27), True),     # in the door: W goes through from both
+        ((0.55, -0.30), E, (0.58, -0.30), False),  # E to the arena's edge moves 0.05, from 0.58 only 0.02
+        ((-0.30, -0.05), N, (-0.32, 0.02), True),  # through the door between the two left rooms: no wall between
+    ]
+    states, actions, jittered, expected = (np.array([c[k] for c in cases]) for k in range(4))
+    np.testing.assert_array_equal(keeps(states, actions, jittered), expected.astype(bool))
+    assert jitter_check("pusher") is None  # envs without state jitter keep every state
+
+
+def test_policy_training_trains_refused_jitter_at_the_stored_state():
+    """The check sees each batch's stored states and their jittered copies (within the
+    jitter), and the share of jittered states kept is the share it accepted."""
+    rng = np.random.default_rng(0)
+    states = np.round(rng.uniform(-0.6, 0.6, (400, 2)) / 0.05) * 0.05
+    actions = rng.integers(1, 9, 400)
+    next_states = states + 0.05
+    streams = np.zeros(400, dtype=np.int64)
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(32, 32), fourier_scale=10), updates_per_round=20,
+                       batch_size=64, state_jitter=0.05, blocked_weight=0.0, erase_loops=False)
+    seen = []
+
+    def east_half(s, a, j):
+        seen.append((s.copy(), j.copy()))
+        return s[:, 0] > 0.0
+
+    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
+    out = train_policy(policy, torch.optim.Adam(policy.parameters()), states, actions, next_states, streams, cfg,
+                       np.random.default_rng(1), jitter_keeps=east_half)
+    share = np.mean([(s[:, 0] > 0).mean() for s, _ in seen])
+    assert len(seen) == 20 and out["policy_jitter_kept"] == pytest.approx(share)
+    assert all(np.abs(j - s).max() <= 0.05 for s, j in seen)
