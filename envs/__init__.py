@@ -39,10 +39,12 @@ def env_spec(name: str) -> EnvSpec:
     return spec if isinstance(spec, EnvSpec) else make_env(name).spec_
 
 
-def jitter_check(name: str):
-    """Env ``name``'s check of jittered training states (``GoalEnv.jitter_keeps``), or None."""
+def jitter_checks(name: str) -> tuple:
+    """Env ``name``'s checks of jittered training states: (``GoalEnv.jitter_keeps``,
+    ``GoalEnv.goes_nowhere``), each None where the env has none."""
     _load_builtin()
-    return getattr(_REGISTRY.get(name), "jitter_keeps", None)
+    factory = _REGISTRY.get(name)
+    return getattr(factory, "jitter_keeps", None), getattr(factory, "goes_nowhere", None)
 
 
 def has_teleop(name: str) -> bool:
@@ -109,4 +111,4 @@ def _register_gymnasium_ids() -> None:
 
 _register_gymnasium_ids()
 
-__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "jitter_check", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "jitter_checks", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]

@@ -189,6 +189,10 @@ class GoalEnv(gym.Env):
     # a pure function of arrays): whether each stored move means the same from its
     # jittered state; None: every jittered state is kept (envs without state_jitter)
     jitter_keeps = None
+    # the env's model of moves that go nowhere (``goes_nowhere(states, actions) -> bool
+    # mask``, pure): a jittered state from which the stored move would not move the robot
+    # trains the blocked-move term for it; None: no such model
+    goes_nowhere = None
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__()

@@ -144,6 +144,10 @@ class FourRoomsEnv(GoalEnv):
     def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
         return jitter_keeps(states, actions, jittered)  # the module's function (GoalEnv.jitter_keeps)
 
+    @staticmethod
+    def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return goes_nowhere(states, actions)  # (GoalEnv.goes_nowhere)
+
 
 def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS) -> np.ndarray:
     """One step with wall sliding: try the full move, else each axis alone, else stay."""
@@ -183,6 +187,13 @@ def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) 
     same_side = ~segments_block(states, jittered, BLOCKING_WALLS, touching=True)
     same_move = np.all(np.abs((moves(states, deltas) - states) - (moves(jittered, deltas) - jittered)) < 1e-9, axis=1)
     return same_side & same_move
+
+
+def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Whether each move leaves the robot where it is (into a wall, or the no-op)."""
+    states = np.atleast_2d(states)
+    deltas = ACTION_DELTAS[np.asarray(actions, dtype=np.int64)]
+    return np.all(np.abs(moves(states, deltas) - states) < 1e-12, axis=1)
 
 
 def _marks(size: int) -> tuple[int, int, int]:

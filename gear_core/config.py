@@ -77,7 +77,11 @@ class PolicyConfig:
     jitter_checked: a jittered state is trained on only where the env's check
     (``GoalEnv.jitter_keeps``) says the stored move means the same from it (on Four
     Rooms: no wall in between, the same displacement); the others train at the stored
-    state. Off, or for an env without a check: every jittered state is kept."""
+    state. Off, or for an env without a check: every jittered state is kept.
+    jitter_blocked: with jitter_checked, a refused jittered state from which the stored
+    move goes nowhere (the env's ``GoalEnv.goes_nowhere``: into a wall) also trains the
+    blocked-move term (blocked_weight) for that move and the pair's goal: a hair off the
+    grid, beside a door's corner, the stored way through is a push into the wall."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -94,6 +98,7 @@ class PolicyConfig:
     relabel_within_episode: bool = False
     state_jitter: float | None = None
     jitter_checked: bool = True
+    jitter_blocked: bool = True
 
     def __post_init__(self) -> None:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
@@ -319,7 +324,8 @@ class ClassifierConfig:
 # before them: a resumed run keeps its behaviour (a new run gets the dataclass default).
 LEGACY_VALUES: dict[str, dict] = {
     "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False,
-               "state_jitter": 0.0, "jitter_checked": False},
+               "state_jitter": 0.0, "jitter_checked": False,
+               "jitter_blocked": False},
     "exploration": {"keep_blocked": False},
 }
 

@@ -91,7 +91,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                  rng: np.random.Generator, ema: GoalPolicy | None = None,
                  teleop: np.ndarray | None = None, blocked_states: np.ndarray | None = None,
                  blocked_actions: np.ndarray | None = None,
-                 jitter_keeps: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
+                 jitter_keeps: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 goes_nowhere: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
                  ) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
@@ -106,11 +107,14 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     (the moving average with ``ema``) on up to 512 of them, whatever the weight. With
     ``config.state_jitter`` > 0 and ``jitter_keeps`` (states, actions, jittered states ->
     bool mask), a jittered state the mask refuses is trained at its stored state
-    (``policy_jitter_kept``: the share kept)."""
+    (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
+    bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
+    goes nowhere also enters the blocked-move term, with the pair's goal
+    (``policy_jitter_nowhere``: their share of the batch)."""
     ends = stream_ends(stream_ids)
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
-    erased, kept = [], []
+    erased, kept, nowhere_share = [], [], []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
     if use_blocked:
@@ -129,26 +133,40 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         if revisits is not None:
             t0, t1 = t1, erase_loops(t1, t2, revisits)
             erased.append(float((t1 != t0).mean()))
-        t1_t = torch.as_tensor(t1)
+        t1_t, t2_t = torch.as_tensor(t1), torch.as_tensor(t2)
         x = s_t[t1_t]
+        extra = []  # (states, goals, actions) of moves that go nowhere from a jittered state
         if jitter > 0:
             noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
             if jitter_keeps is not None:
-                ok = np.asarray(jitter_keeps(states[t1], actions[t1], states[t1] + noise), dtype=bool)
+                moved_to = states[t1] + noise
+                ok = np.asarray(jitter_keeps(states[t1], actions[t1], moved_to), dtype=bool)
+                if goes_nowhere is not None and config.blocked_weight > 0 and not ok.all():
+                    rows = np.flatnonzero(~ok)
+                    rows = rows[np.asarray(goes_nowhere(moved_to[rows], actions[t1][rows]), dtype=bool)]
+                    nowhere_share.append(len(rows) / len(t1))
+                    if len(rows):
+                        rt = torch.as_tensor(rows)
+                        extra.append((torch.as_tensor(moved_to[rows], dtype=x.dtype), ns_t[t2_t[rt]], a_t[t1_t[rt]]))
                 noise[~ok] = 0.0
                 kept.append(float(ok.mean()))
             x = x + torch.as_tensor(noise, dtype=x.dtype)
-        if use_blocked:  # one forward pass for both terms
+        if use_blocked:
             b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
             g = torch.as_tensor(rng.integers(0, len(ns_t), size=config.blocked_batch_size))
-            both = policy.logits(torch.cat([x, bs_t[b]]), torch.cat([ns_t[torch.as_tensor(t2)], ns_t[g]]))
+            extra.insert(0, (bs_t[b], ns_t[g], ba_t[b]))
+        if extra:  # one forward pass for both terms
+            both = policy.logits(torch.cat([x] + [e[0] for e in extra]), torch.cat([ns_t[t2_t]] + [e[1] for e in extra]))
             logits, b_logits = both[: len(t1)], both[len(t1):]
+            b_actions = torch.cat([e[2] for e in extra])
             loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
-            loss = loss + config.blocked_weight * blocked_loss(b_logits, ba_t[b])
-            with torch.no_grad():
-                blocked_p.append(torch.softmax(b_logits, -1).gather(1, ba_t[b][:, None]).mean().item())
+            loss = loss + config.blocked_weight * blocked_loss(b_logits, b_actions)
+            if use_blocked:  # the buffer's blocked steps: the first of them
+                with torch.no_grad():
+                    n_b = config.blocked_batch_size
+                    blocked_p.append(torch.softmax(b_logits[:n_b], -1).gather(1, b_actions[:n_b, None]).mean().item())
         else:
-            logits = policy.logits(x, ns_t[torch.as_tensor(t2)])
+            logits = policy.logits(x, ns_t[t2_t])
             loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -165,6 +183,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         out["policy_loops_erased"] = float(np.mean(erased))  # share of the pairs whose t1 moved on
     if kept:
         out["policy_jitter_kept"] = float(np.mean(kept))
+    if nowhere_share:
+        out["policy_jitter_nowhere"] = float(np.sum(nowhere_share) / len(kept))
     if blocked_p:
         out["policy_blocked_prob"] = float(np.mean(blocked_p[-k:]))
     if blocked_actions is not None and len(blocked_actions) and len(next_states):

@@ -16,7 +16,7 @@ import torch
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from envs import jitter_check
+from envs import jitter_checks
 from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
 from gear_core.relabel import episode_streams, remove_stationary
@@ -37,6 +37,13 @@ def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> 
     if checkpoint is not None and checkpoint.get("optimizer"):
         optimizer.load_state_dict(checkpoint["optimizer"])
     return optimizer
+
+
+def jitter_hooks(c) -> dict:
+    """The env's checks of jittered states that the run's policy config turns on."""
+    keeps, nowhere = jitter_checks(c.env)
+    keeps = keeps if c.policy.jitter_checked else None
+    return {"jitter_keeps": keeps, "goes_nowhere": nowhere if keeps is not None and c.policy.jitter_blocked else None}
 
 
 @task(name="train_policy", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
@@ -74,7 +81,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
-                         jitter_keeps=jitter_check(c.env) if c.policy.jitter_checked else None)
+                         **jitter_hooks(c))
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))
     metrics["time_train_policy_s"] = time.perf_counter() - started

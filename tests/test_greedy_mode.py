@@ -11,6 +11,7 @@ import torch
 from envs import make_env
 from gear_core.config import ExplorationConfig, NetworkConfig, PolicyConfig
 from gear_core.exploration import ExplorerCarry, explore
+from gear_core.networks import as_tensor
 from gear_core.policy import GoalPolicy, blocked_loss, blocked_mode_rate, split_blocked, train_policy
 
 WEST = 5  # Four Rooms: action 5 is W
@@ -186,9 +187,9 @@ def test_a_jittered_state_is_kept_only_where_the_stored_move_means_the_same():
     """Four Rooms' check, by hand: across the wall y = 0 (top-right room above, bottom-right
     below), no; on the same side, yes; past a door's corner, where the stored W now runs
     into the wall x = 0, no; at the arena's edge, where E is clipped shorter, no."""
-    from envs import jitter_check
+    from envs import jitter_checks
 
-    keeps = jitter_check("four_rooms")
+    keeps, nowhere = jitter_checks("four_rooms")
     N, W, E = 3, 5, 1
     cases = [  # (stored state, action, jittered state, kept)
         ((0.20, -0.05), E, (0.20, 0.01), False),   # the jitter crosses the wall y = 0
@@ -200,7 +201,10 @@ def test_a_jittered_state_is_kept_only_where_the_stored_move_means_the_same():
     ]
     states, actions, jittered, expected = (np.array([c[k] for c in cases]) for k in range(4))
     np.testing.assert_array_equal(keeps(states, actions, jittered), expected.astype(bool))
-    assert jitter_check("pusher") is None  # envs without state jitter keep every state
+    assert jitter_checks("pusher") == (None, None)  # envs without state jitter keep every state
+    # the moves that go nowhere: W below the door's corner, N into the wall y = 0, the no-op
+    np.testing.assert_array_equal(nowhere(np.array([[0.03, -0.41], [0.03, -0.39], [0.2, -0.03], [0.2, -0.3]]),
+                                          np.array([W, W, N, 0])), [True, False, True, True])
 
 
 def test_policy_training_trains_refused_jitter_at_the_stored_state():
@@ -225,3 +229,42 @@ def test_policy_training_trains_refused_jitter_at_the_stored_state():
     share = np.mean([(s[:, 0] > 0).mean() for s, _ in seen])
     assert len(seen) == 20 and out["policy_jitter_kept"] == pytest.approx(share)
     assert all(np.abs(j - s).max() <= 0.05 for s, j in seen)
+
+
+def _walk_west_through_the_corner():
+    """A stream along the row y = -0.40 from x = 0.30 to -0.20, W every step: on the grid it
+    passes exactly through the lower corner of the door in the wall x = 0 (a hair below
+    that row the same W runs into the wall)."""
+    xs = np.round(np.arange(0.30, -0.2001, -0.05), 6)
+    states = np.stack([xs[:-1], np.full(len(xs) - 1, -0.40)], 1)
+    next_states = np.stack([xs[1:], np.full(len(xs) - 1, -0.40)], 1)
+    reps = 20
+    return (np.tile(states, (reps, 1)), np.full(len(states) * reps, WEST), np.tile(next_states, (reps, 1)),
+            np.repeat(np.arange(reps), len(states)))
+
+
+@pytest.mark.parametrize("with_nowhere", [True, False])
+def test_a_stored_move_that_goes_nowhere_from_its_jittered_state_is_trained_away_there(with_nowhere):
+    from envs import jitter_checks
+
+    keeps, nowhere = jitter_checks("four_rooms")
+    states, actions, next_states, streams = _walk_west_through_the_corner()
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=400,
+                       batch_size=128, relabel_window=20, state_jitter=0.05, blocked_weight=1.0, erase_loops=False,
+                       ema_decay=0.0)
+    torch.manual_seed(0)
+    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
+    out = train_policy(policy, torch.optim.Adam(policy.parameters(), lr=3e-3), states, actions, next_states,
+                       streams, cfg, np.random.default_rng(0), jitter_keeps=keeps,
+                       goes_nowhere=nowhere if with_nowhere else None)
+    below = np.array([[0.03, -0.415], [0.02, -0.42], [0.04, -0.41]])  # W goes nowhere from here
+    on_row = np.array([[0.20, -0.40], [0.15, -0.40]])  # W moves on from here
+    goal = np.array([-0.2, -0.4])
+    with torch.no_grad():
+        p_below = torch.softmax(policy.logits(as_tensor(below), as_tensor(np.tile(goal, (3, 1)))), -1)[:, WEST]
+        p_row = torch.softmax(policy.logits(as_tensor(on_row), as_tensor(np.tile(goal, (2, 1)))), -1)[:, WEST]
+    assert p_row.min() > 0.9  # the stored way is learnt either way
+    if with_nowhere:
+        assert out["policy_jitter_nowhere"] > 0.0 and p_below.max() < 0.5
+    else:
+        assert "policy_jitter_nowhere" not in out and p_below.min() > 0.8
