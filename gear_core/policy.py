@@ -139,11 +139,12 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         if jitter > 0:
             noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
             if jitter_keeps is not None:
-                moved_to = states[t1] + noise
-                ok = np.asarray(jitter_keeps(states[t1], actions[t1], moved_to), dtype=bool)
+                stored_s, stored_a = states[t1], actions[t1]
+                moved_to = stored_s + noise
+                ok = np.asarray(jitter_keeps(stored_s, stored_a, moved_to), dtype=bool)
                 if goes_nowhere is not None and config.blocked_weight > 0 and not ok.all():
                     rows = np.flatnonzero(~ok)
-                    rows = rows[np.asarray(goes_nowhere(moved_to[rows], actions[t1][rows]), dtype=bool)]
+                    rows = rows[np.asarray(goes_nowhere(moved_to[rows], stored_a[rows]), dtype=bool)]
                     nowhere_share.append(len(rows) / len(t1))
                     if len(rows):
                         rt = torch.as_tensor(rows)
