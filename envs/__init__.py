@@ -41,10 +41,10 @@ def env_spec(name: str) -> EnvSpec:
 
 def jitter_checks(name: str) -> tuple:
     """Env ``name``'s checks of jittered training states: (``GoalEnv.jitter_keeps``,
-    ``GoalEnv.goes_nowhere``), each None where the env has none."""
+    ``GoalEnv.goes_nowhere``, ``GoalEnv.slid_moves``), each None where the env has none."""
     _load_builtin()
     factory = _REGISTRY.get(name)
-    return getattr(factory, "jitter_keeps", None), getattr(factory, "goes_nowhere", None)
+    return tuple(getattr(factory, hook, None) for hook in ("jitter_keeps", "goes_nowhere", "slid_moves"))
 
 
 def has_teleop(name: str) -> bool:

@@ -148,6 +148,10 @@ class FourRoomsEnv(GoalEnv):
     def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         return goes_nowhere(states, actions)  # (GoalEnv.goes_nowhere)
 
+    @staticmethod
+    def slid_moves(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
+        return slid_moves(states, actions, jittered)  # (GoalEnv.slid_moves)
+
 
 def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS) -> np.ndarray:
     """One step with wall sliding: try the full move, else each axis alone, else stay."""
@@ -194,6 +198,29 @@ def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     states = np.atleast_2d(states)
     deltas = ACTION_DELTAS[np.asarray(actions, dtype=np.int64)]
     return np.all(np.abs(moves(states, deltas) - states) < 1e-12, axis=1)
+
+
+def slid_moves(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
+    """For each stored move (``states[i]``, ``actions[i]``), the action that names the move
+    it makes from its jittered state, where that move is another than the stored state's
+    (it slides along a wall there, or no longer slides) and still ends near the stored
+    move's end: no wall between the two ends, nor between the two states, and the ends no
+    farther apart than the two states are. -1 elsewhere: the same move from both, a move
+    that goes nowhere (``goes_nowhere``), one clipped at the arena's edge (no action names
+    it), or one ending elsewhere. Beside a wall the diagonal that slid is trained as the
+    straight move it made, so the policy's mode there is a move that does what it says."""
+    states, jittered = np.atleast_2d(states), np.atleast_2d(jittered)
+    actions = np.asarray(actions, dtype=np.int64)
+    deltas = ACTION_DELTAS[actions]
+    stored_end, end = moves(states, deltas), moves(jittered, deltas)
+    made = end - jittered
+    names = np.all(np.abs(made[:, None, :] - ACTION_DELTAS[None]) < 1e-9, axis=2)  # (n, actions)
+    named, action = names.any(axis=1), names.argmax(axis=1)
+    other = np.any(np.abs(made - (stored_end - states)) >= 1e-9, axis=1)
+    near = (np.abs(end - stored_end).max(axis=1) <= np.abs(jittered - states).max(axis=1) + 1e-9)
+    apart = (segments_block(states, jittered, BLOCKING_WALLS, touching=True)
+             | segments_block(stored_end, end, BLOCKING_WALLS, touching=True))
+    return np.where(named & (action != 0) & other & near & ~apart, action, -1)
 
 
 def _marks(size: int) -> tuple[int, int, int]:

@@ -81,7 +81,12 @@ class PolicyConfig:
     jitter_blocked: with jitter_checked, a refused jittered state from which the stored
     move goes nowhere (the env's ``GoalEnv.goes_nowhere``: into a wall) also trains the
     blocked-move term (blocked_weight) for that move and the pair's goal: a hair off the
-    grid, beside a door's corner, the stored way through is a push into the wall."""
+    grid, beside a door's corner, the stored way through is a push into the wall.
+    jitter_slides: with jitter_checked, a refused jittered state from which the stored
+    move slides along a wall (or no longer slides) but ends near the stored move's end
+    (the env's ``GoalEnv.slid_moves``) is trained there on the action naming the move
+    it makes: beside a wall a diagonal that slid is the straight move it made, so the
+    greedy policy there does not pick a diagonal whose slide runs in circles."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -99,6 +104,7 @@ class PolicyConfig:
     state_jitter: float | None = None
     jitter_checked: bool = True
     jitter_blocked: bool = True
+    jitter_slides: bool = True
 
     def __post_init__(self) -> None:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
@@ -325,7 +331,7 @@ class ClassifierConfig:
 LEGACY_VALUES: dict[str, dict] = {
     "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False,
                "state_jitter": 0.0, "jitter_checked": False,
-               "jitter_blocked": False},
+               "jitter_blocked": False, "jitter_slides": False},
     "exploration": {"keep_blocked": False},
 }
 

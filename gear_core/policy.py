@@ -92,7 +92,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                  teleop: np.ndarray | None = None, blocked_states: np.ndarray | None = None,
                  blocked_actions: np.ndarray | None = None,
                  jitter_keeps: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 goes_nowhere: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+                 goes_nowhere: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 slid_moves: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
                  ) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
@@ -110,11 +111,14 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
     bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
     goes nowhere also enters the blocked-move term, with the pair's goal
-    (``policy_jitter_nowhere``: their share of the batch)."""
+    (``policy_jitter_nowhere``: their share of the batch); with ``slid_moves`` (states,
+    actions, jittered states -> the action naming the move made from there, -1: none), a
+    refused one it names an action for is trained there on that action instead
+    (``policy_jitter_slid``: their share of the batch)."""
     ends = stream_ends(stream_ids)
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
-    erased, kept, nowhere_share = [], [], []
+    erased, kept, nowhere_share, slid_share = [], [], [], []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
     if use_blocked:
@@ -135,6 +139,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
             erased.append(float((t1 != t0).mean()))
         t1_t, t2_t = torch.as_tensor(t1), torch.as_tensor(t2)
         x = s_t[t1_t]
+        y = a_t[t1_t]  # the actions trained on
         extra = []  # (states, goals, actions) of moves that go nowhere from a jittered state
         if jitter > 0:
             noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
@@ -149,8 +154,16 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                     if len(rows):
                         rt = torch.as_tensor(rows)
                         extra.append((torch.as_tensor(moved_to[rows], dtype=x.dtype), ns_t[t2_t[rt]], a_t[t1_t[rt]]))
-                noise[~ok] = 0.0
                 kept.append(float(ok.mean()))
+                if slid_moves is not None and not ok.all():
+                    rows = np.flatnonzero(~ok)
+                    made = np.asarray(slid_moves(stored_s[rows], stored_a[rows], moved_to[rows]), dtype=np.int64)
+                    rows, made = rows[made >= 0], made[made >= 0]
+                    slid_share.append(len(rows) / len(t1))
+                    if len(rows):
+                        y[torch.as_tensor(rows)] = torch.as_tensor(made)  # y is the batch's own copy
+                        ok[rows] = True  # trained at the jittered state, on the move made there
+                noise[~ok] = 0.0
             x = x + torch.as_tensor(noise, dtype=x.dtype)
         if use_blocked:
             b = torch.as_tensor(rng.integers(0, len(ba_t), size=config.blocked_batch_size))
@@ -160,7 +173,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
             both = policy.logits(torch.cat([x] + [e[0] for e in extra]), torch.cat([ns_t[t2_t]] + [e[1] for e in extra]))
             logits, b_logits = both[: len(t1)], both[len(t1):]
             b_actions = torch.cat([e[2] for e in extra])
-            loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
+            loss = relabel_loss(logits, y, t2 - t1, config.relabel_discount)
             loss = loss + config.blocked_weight * blocked_loss(b_logits, b_actions)
             if use_blocked:  # the buffer's blocked steps: the first of them
                 with torch.no_grad():
@@ -168,7 +181,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                     blocked_p.append(torch.softmax(b_logits[:n_b], -1).gather(1, b_actions[:n_b, None]).mean().item())
         else:
             logits = policy.logits(x, ns_t[t2_t])
-            loss = relabel_loss(logits, a_t[t1_t], t2 - t1, config.relabel_discount)
+            loss = relabel_loss(logits, y, t2 - t1, config.relabel_discount)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
@@ -176,7 +189,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         if ema is not None:
             ema_update(ema, policy, config.ema_decay)
         losses.append(loss.item())
-        accs.append((logits.argmax(-1) == a_t[t1_t]).float().mean().item())
+        accs.append((logits.argmax(-1) == y).float().mean().item())
     policy.eval()
     k = max(1, len(losses) // 10)
     out = {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
@@ -186,6 +199,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         out["policy_jitter_kept"] = float(np.mean(kept))
     if nowhere_share:
         out["policy_jitter_nowhere"] = float(np.sum(nowhere_share) / len(kept))
+    if slid_share:
+        out["policy_jitter_slid"] = float(np.sum(slid_share) / len(kept))
     if blocked_p:
         out["policy_blocked_prob"] = float(np.mean(blocked_p[-k:]))
     if blocked_actions is not None and len(blocked_actions) and len(next_states):

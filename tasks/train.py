@@ -41,9 +41,10 @@ def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> 
 
 def jitter_hooks(c) -> dict:
     """The env's checks of jittered states that the run's policy config turns on."""
-    keeps, nowhere = jitter_checks(c.env)
+    keeps, nowhere, slid = jitter_checks(c.env)
     keeps = keeps if c.policy.jitter_checked else None
-    return {"jitter_keeps": keeps, "goes_nowhere": nowhere if keeps is not None and c.policy.jitter_blocked else None}
+    return {"jitter_keeps": keeps, "goes_nowhere": nowhere if keeps is not None and c.policy.jitter_blocked else None,
+            "slid_moves": slid if keeps is not None and c.policy.jitter_slides else None}
 
 
 @task(name="train_policy", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)

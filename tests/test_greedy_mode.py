@@ -189,7 +189,7 @@ def test_a_jittered_state_is_kept_only_where_the_stored_move_means_the_same():
     into the wall x = 0, no; at the arena's edge, where E is clipped shorter, no."""
     from envs import jitter_checks
 
-    keeps, nowhere = jitter_checks("four_rooms")
+    keeps, nowhere, _ = jitter_checks("four_rooms")
     N, W, E = 3, 5, 1
     cases = [  # (stored state, action, jittered state, kept)
         ((0.20, -0.05), E, (0.20, 0.01), False),   # the jitter crosses the wall y = 0
@@ -201,7 +201,7 @@ def test_a_jittered_state_is_kept_only_where_the_stored_move_means_the_same():
     ]
     states, actions, jittered, expected = (np.array([c[k] for c in cases]) for k in range(4))
     np.testing.assert_array_equal(keeps(states, actions, jittered), expected.astype(bool))
-    assert jitter_checks("pusher") == (None, None)  # envs without state jitter keep every state
+    assert jitter_checks("pusher") == (None, None, None)  # envs without state jitter keep every state
     # the moves that go nowhere: W below the door's corner, N into the wall y = 0, the no-op
     np.testing.assert_array_equal(nowhere(np.array([[0.03, -0.41], [0.03, -0.39], [0.2, -0.03], [0.2, -0.3]]),
                                           np.array([W, W, N, 0])), [True, False, True, True])
@@ -247,7 +247,7 @@ def _walk_west_through_the_corner():
 def test_a_stored_move_that_goes_nowhere_from_its_jittered_state_is_trained_away_there(with_nowhere):
     from envs import jitter_checks
 
-    keeps, nowhere = jitter_checks("four_rooms")
+    keeps, nowhere, _ = jitter_checks("four_rooms")
     states, actions, next_states, streams = _walk_west_through_the_corner()
     cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=400,
                        batch_size=128, relabel_window=20, state_jitter=0.05, blocked_weight=1.0, erase_loops=False,
@@ -268,3 +268,63 @@ def test_a_stored_move_that_goes_nowhere_from_its_jittered_state_is_trained_away
         assert out["policy_jitter_nowhere"] > 0.0 and p_below.max() < 0.5
     else:
         assert "policy_jitter_nowhere" not in out and p_below.min() > 0.8
+
+
+def test_a_slide_from_a_jittered_state_is_named_by_the_move_it_makes():
+    """Four Rooms' slides, by hand: beside the wall x = 0 above the door the stored SW from
+    (0.05, -0.15) slides S from a state a hair off the wall, and ends 0.01 from the stored
+    end: trained as S. The same move from both, a move into the wall, a jitter across a
+    wall, and a slide ending farther off than the jitter: none."""
+    from envs import jitter_checks
+
+    *_, slid = jitter_checks("four_rooms")
+    N, W, E, NE, NW, SW, S = 3, 5, 1, 2, 4, 6, 7
+    cases = [  # (stored state, action, jittered state, the move made there or -1)
+        ((0.05, -0.15), SW, (0.01, -0.16), S),     # W is blocked by the wall x = 0: S
+        ((0.05, -0.15), NW, (0.01, -0.14), -1),    # NW slides N from both
+        ((0.05, -0.25), W, (0.01, -0.24), -1),     # in the door: W from both
+        ((0.05, -0.20), W, (0.01, -0.19), -1),     # into the wall: goes nowhere
+        ((-0.02, -0.25), NE, (-0.02, -0.24), -1),  # NE from both (through the door)
+        ((-0.05, -0.25), NE, (-0.02, -0.205), E),  # NE slides E through the door, 0.03 off the stored end
+        ((0.20, -0.05), NE, (0.20, 0.01), -1),     # the jitter crosses the wall y = 0
+        ((0.04, -0.15), SW, (0.04, -0.14), -1),    # slides S, ending 0.04 off; the jitter was 0.01
+    ]
+    states, actions, jittered, expected = (np.array([c[k] for c in cases]) for k in range(4))
+    np.testing.assert_array_equal(slid(states, actions, jittered), expected)
+
+
+def _walk_south_west_past_the_wall():
+    """A stream SW from (0.05, -0.15) to the door in the wall x = 0 and W through it to
+    (-0.20, -0.25): from a state a hair off the wall the stored SW slides S."""
+    states = np.array([[0.05, -0.15], [0.0, -0.20], [-0.05, -0.25], [-0.10, -0.25], [-0.15, -0.25]])
+    actions = np.array([6, 6, 5, 5, 5])
+    next_states = np.array([[0.0, -0.20], [-0.05, -0.25], [-0.10, -0.25], [-0.15, -0.25], [-0.20, -0.25]])
+    reps = 40
+    return (np.tile(states, (reps, 1)), np.tile(actions, reps), np.tile(next_states, (reps, 1)),
+            np.repeat(np.arange(reps), len(states)))
+
+
+@pytest.mark.parametrize("with_slides", [True, False])
+def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_as_the_move_made(with_slides):
+    from envs import jitter_checks
+
+    keeps, nowhere, slid = jitter_checks("four_rooms")
+    states, actions, next_states, streams = _walk_south_west_past_the_wall()
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=400,
+                       batch_size=128, relabel_window=5, state_jitter=0.05, blocked_weight=1.0, erase_loops=False,
+                       ema_decay=0.0)
+    torch.manual_seed(0)
+    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
+    out = train_policy(policy, torch.optim.Adam(policy.parameters(), lr=3e-3), states, actions, next_states,
+                       streams, cfg, np.random.default_rng(0), jitter_keeps=keeps, goes_nowhere=nowhere,
+                       slid_moves=slid if with_slides else None)
+    beside = np.array([[0.01, -0.16], [0.015, -0.14], [0.01, -0.12]])  # SW slides S from here
+    goal = np.array([-0.2, -0.25])
+    with torch.no_grad():
+        mode = policy.logits(as_tensor(beside), as_tensor(np.tile(goal, (3, 1)))).argmax(-1).numpy()
+        stored = policy.logits(as_tensor(states[:1]), as_tensor(goal[None])).argmax(-1).item()
+    assert stored == 6  # SW at the stored state either way
+    if with_slides:
+        assert out["policy_jitter_slid"] > 0.0 and (mode == 7).all()  # S: the move SW made there
+    else:
+        assert "policy_jitter_slid" not in out and (mode == 6).all()
