@@ -216,6 +216,7 @@ def read_run_result(client, spec: SweepRunSpec, mlflow_run_id: str, ran: bool) -
     (``fraction_subgoals_reached``), averaged over the rounds.""" 
     curve = _history(client, mlflow_run_id, "eval_success_rate")
     greedy = _history(client, mlflow_run_id, "eval_greedy_success_rate")
+    remembering = _history(client, mlflow_run_id, "eval_memory_success_rate")
     metrics = client.get_run(mlflow_run_id).data.metrics
     row = {"env": spec.env, "method": spec.method, "seed": spec.seed,
            "final_success": curve[-1][1] if curve else float("nan"),
@@ -223,6 +224,7 @@ def read_run_result(client, spec: SweepRunSpec, mlflow_run_id: str, ran: bool) -
                                               curve[-1][0] if curve else None) for end in ("low", "high")},
            "best_success": max(v for _, v in curve) if curve else float("nan"),
            "final_greedy_success": greedy[-1][1] if greedy else float("nan"),
+           "final_memory_success": remembering[-1][1] if remembering else float("nan"),
            "subgoals_reached": _mean_of(_history(client, mlflow_run_id, "fraction_subgoals_reached")),
            "labels": int(metrics.get("labels_total", 0)),
            "env_steps": int(metrics.get("env_steps", 0)),

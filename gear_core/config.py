@@ -378,6 +378,11 @@ class RunConfig:
     eval_temperature: the policy's sampling temperature in the evaluation whose success
         rate is reported (``eval_success_rate``); a greedy evaluation is logged beside
         it (``eval_greedy_success_rate``). 0 makes the reported one greedy.
+    eval_memory: also evaluate the greedy policy with a memory of the moves tried
+        (``gear_core.evaluation.evaluate_policy``'s ``memory``: from a state an episode is
+        in again, the most likely move not taken from it yet), logged as
+        ``eval_memory_success_rate``: a deterministic way to act that a push into a wall
+        or a two-move loop does not hold for ever.
     """
 
     env: str = "four_rooms"
@@ -399,6 +404,7 @@ class RunConfig:
     eval_batch: int = 10
     eval_half_width: float = 0.1
     eval_temperature: float = 1.0
+    eval_memory: bool = True
     eval_video_frames: int = 60
     collect_ahead: bool = False
     policy: PolicyConfig = field(default_factory=PolicyConfig)

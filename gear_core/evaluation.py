@@ -1,8 +1,9 @@
 """Checkpoint evaluation from the initial-state distribution (the EARL protocol).
 
 Each episode starts from a rho_0 sample, commands the task goal directly, acts
-greedily for up to the env's evaluation horizon and stops on success. Episodes run
-side by side so the policy is queried in one batch per step.
+greedily (or sampled at a temperature, or greedily with a memory of the moves tried) for
+up to the env's evaluation horizon and stops on success. Episodes run side by side so
+the policy is queried in one batch per step.
 """
 
 from __future__ import annotations
@@ -12,6 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gear_core.policy import untried_mode
+
+# the decimals to which the memory mode compares states (as loop-erased relabelling does):
+# exact revisits, as on Four Rooms' grid or a pusher whose finger moved back untouched
+MEMORY_DECIMALS = 6
 Z_95 = 1.959963984540054  # the standard normal's 97.5% quantile: two-sided 95%
 
 
@@ -83,7 +89,7 @@ def merge_results(results: list[EvaluationResult]) -> EvaluationResult:
 
 def evaluate_to_precision(make_env, policy, batch: int, max_episodes: int, target_half_width: float,
                           rng: np.random.Generator, goal: np.ndarray | None = None,
-                          temperature: float = 0.0) -> EvaluationResult:
+                          temperature: float = 0.0, memory: bool = False) -> EvaluationResult:
     """Batches of ``batch`` episodes from rho_0 until the success rate's 95% Wilson
     interval is at most +-``target_half_width`` or ``max_episodes`` have run (the last
     batch cut to fit). ``batch`` = ``max_episodes`` is a fixed-size evaluation (the
@@ -96,7 +102,7 @@ def evaluate_to_precision(make_env, policy, batch: int, max_episodes: int, targe
     while True:
         envs = iter(pool)
         results.append(evaluate_policy(lambda: next(envs), policy, min(batch, max_episodes - n), rng, goal=goal,
-                                       temperature=temperature))
+                                       temperature=temperature, memory=memory))
         n += len(results[-1].success)
         successes += int(results[-1].success.sum())
         low, high = wilson_interval(successes, n)
@@ -105,9 +111,15 @@ def evaluate_to_precision(make_env, policy, batch: int, max_episodes: int, targe
 
 
 def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
-                    goal: np.ndarray | None = None, temperature: float = 0.0) -> EvaluationResult:
+                    goal: np.ndarray | None = None, temperature: float = 0.0, memory: bool = False) -> EvaluationResult:
     """Rolls the policy out from ``episodes`` rho_0 samples: greedily, or sampling
-    from softmax(logits / temperature) when ``temperature`` > 0."""
+    from softmax(logits / temperature) when ``temperature`` > 0. With ``memory`` (greedy
+    only; the policy's ``action_logits``), each episode remembers the moves it took from
+    each state it was in (states to ``MEMORY_DECIMALS``) and takes, from a state it is in
+    again, the most likely move not taken from it yet: a push that went nowhere, or a
+    loop's way round, is not taken again (all taken: the most likely)."""
+    if memory and temperature > 0:
+        raise ValueError(f"the memory mode is greedy: temperature must be 0, got {temperature}")
     envs = [make_env() for _ in range(episodes)]
     spec = envs[0].spec_
     goal = envs[0].forward_goal if goal is None else np.asarray(goal, dtype=np.float64)
@@ -121,6 +133,7 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
         distances.append([info["oracle_distance"]])
         reached.append([bool(info["is_success"])])
     taken: list[list[int]] = [[] for _ in range(episodes)]
+    tried: list[dict[tuple, np.ndarray]] = [{} for _ in range(episodes)]  # state -> moves taken from it
     active = np.ones(episodes, dtype=bool)
     success = np.zeros(episodes, dtype=bool)
     steps = np.zeros(episodes, dtype=np.int64)
@@ -129,7 +142,16 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
         if idx.size == 0:
             break
         states = np.stack([envs[i].state for i in idx])
-        actions = policy.act(states, np.broadcast_to(goal, states.shape), rng, temperature=temperature)
+        goals = np.broadcast_to(goal, states.shape)
+        if memory:
+            logits = policy.action_logits(states, goals)
+            keys = [tuple(np.round(s, MEMORY_DECIMALS)) for s in states]
+            marks = [tried[i].setdefault(k, np.zeros(logits.shape[1], dtype=bool)) for i, k in zip(idx, keys)]
+            actions = untried_mode(logits, np.stack(marks))
+            for m, a in zip(marks, actions):
+                m[a] = True
+        else:
+            actions = policy.act(states, goals, rng, temperature=temperature)
         for i, a in zip(idx, actions):
             _, _, _, _, info = envs[i].step(int(a))
             steps[i] += 1

@@ -98,6 +98,10 @@ class PPOGoalPolicy:
         obs = torch.as_tensor(self.encoder(states, goals))
         return self.net.get_distribution(obs).distribution.logits.numpy().astype(np.float64)
 
+    def action_logits(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """The logits ``act`` chooses from (``GoalPolicy.action_logits``)."""
+        return self.logits(states, goals)
+
     def act(self, states: np.ndarray, goals: np.ndarray, rng: np.random.Generator, temperature: float = 0.0) -> np.ndarray:
         """Actions for a batch of (state, goal): the most likely at temperature 0, else
         sampled from softmax(logits / temperature) with ``rng`` (1: PPO's own policy)."""

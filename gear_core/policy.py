@@ -30,7 +30,12 @@ class GoalPolicy(nn.Module):
         sampled from softmax(logits / temperature) with ``rng``."""
         s = np.atleast_2d(states)
         g = np.atleast_2d(goals)
-        return sample_actions(self.logits(as_tensor(s), as_tensor(g)).numpy().astype(np.float64), rng, temperature)
+        return sample_actions(self.action_logits(s, g), rng, temperature)
+
+    @torch.no_grad()
+    def action_logits(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """The logits (float64 array, one row a (state, goal)) ``act`` chooses from."""
+        return self.logits(as_tensor(np.atleast_2d(states)), as_tensor(np.atleast_2d(goals))).numpy().astype(np.float64)
 
 
 def sample_actions(logits: np.ndarray, rng: np.random.Generator, temperature: float) -> np.ndarray:
@@ -44,6 +49,16 @@ def sample_actions(logits: np.ndarray, rng: np.random.Generator, temperature: fl
     p /= p.sum(axis=-1, keepdims=True)
     u = rng.random((len(p), 1))
     return np.minimum((p.cumsum(axis=-1) < u).sum(axis=-1), logits.shape[-1] - 1)
+
+
+def untried_mode(logits: np.ndarray, tried: np.ndarray) -> np.ndarray:
+    """The most likely action of each row of ``logits`` among those ``tried`` (bool, the
+    same shape) leaves False; where every action has been tried, the most likely."""
+    logits, tried = np.asarray(logits, dtype=np.float64), np.asarray(tried, dtype=bool)
+    if logits.shape != tried.shape:
+        raise ValueError(f"tried must have the logits' shape {logits.shape}, got {tried.shape}")
+    masked = np.where(tried & ~tried.all(axis=-1, keepdims=True), -np.inf, logits)
+    return masked.argmax(axis=-1)
 
 
 def relabel_loss(logits: torch.Tensor, actions: torch.Tensor, steps_ahead: np.ndarray, discount: float) -> torch.Tensor:
@@ -211,4 +226,4 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     return out
 
 
-__all__ = ["GoalPolicy", "train_policy", "relabel_batch", "blocked_mode_rate", "split_blocked"]
+__all__ = ["GoalPolicy", "train_policy", "relabel_batch", "blocked_mode_rate", "split_blocked", "untried_mode"]

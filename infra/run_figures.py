@@ -1,6 +1,7 @@
 """The success curve of one run as a PNG (matplotlib, Agg: no display, no global pyplot
 state): success from rho_0 at each evaluation with its 95% Wilson band, the greedy
-policy's success beside it, and the deployable checkpoint marked."""
+policy's success (and, with ``RunConfig.eval_memory``, the greedy policy's with a memory of
+the moves tried) beside it, and the deployable checkpoint marked."""
 
 from __future__ import annotations
 
@@ -26,9 +27,10 @@ def env_steps_formatter():
 
 def success_curve_png(title: str, sampled: Sequence[Point], low: Sequence[Point] = (), high: Sequence[Point] = (),
                       greedy: Sequence[Point] = (), deployable_step: int | None = None, episodes: int | None = None,
-                      dpi: int = 110) -> bytes:
-    """The figure's PNG bytes. ``sampled``, ``low``, ``high`` and ``greedy`` are
-    (env steps, value) points; the band is drawn where both bounds are known."""
+                      dpi: int = 110, memory: Sequence[Point] = ()) -> bytes:
+    """The figure's PNG bytes. ``sampled``, ``low``, ``high``, ``greedy`` and ``memory``
+    (greedy with a memory of the moves tried) are (env steps, value) points; the band
+    is drawn where both bounds are known."""
     if not sampled:
         raise ValueError("success_curve_png needs at least one evaluation, got none")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -49,6 +51,10 @@ def success_curve_png(title: str, sampled: Sequence[Point], low: Sequence[Point]
         gx, gy = _xy(greedy)
         ax.plot(gx, gy, marker="s", markersize=3.5, linewidth=1.4, linestyle="--", color="tab:orange",
                 label="greedy (most likely action)", zorder=3, clip_on=False)
+    if memory:
+        mx, my = _xy(memory)
+        ax.plot(mx, my, marker="^", markersize=3.5, linewidth=1.2, linestyle=":", color="tab:green",
+                label="greedy with a memory of moves tried", zorder=3, clip_on=False)
     if deployable_step is not None and deployable_step in set(x):
         ax.plot([deployable_step], [y[list(x).index(deployable_step)]], marker="*", markersize=16, color="tab:red",
                 linestyle="none", label="deployable checkpoint", zorder=4, clip_on=False)

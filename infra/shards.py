@@ -107,7 +107,8 @@ EVALUATION_COLUMNS = {
     "run_id": "the run",
     "round": "the round whose policy was evaluated",
     "env_steps": "env steps of the run when it was evaluated",
-    "mode": "sampled: actions sampled at the evaluation temperature, greedy: the most likely action",
+    "mode": ("sampled: actions sampled at the evaluation temperature, greedy: the most likely action, "
+             "memory: the most likely action not yet taken from a state the episode is in again"),
     "episode": "the rollout (each starts from its own rho_0 sample)",
     "t": "step of the rollout; row t is the state after t actions",
     "action": "the action taken in this state (null in the rollout's last state)",

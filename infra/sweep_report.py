@@ -5,7 +5,8 @@ Pure reporting: rows and curves in, text and PNG out; nothing here runs or track
 A row is one run of the sweep (``ROW_FIELDS``): its env, method and seed, the success
 rate from rho_0 at its last checkpoint (``final_success``, with its 95% Wilson interval
 ``final_success_low`` .. ``final_success_high``) and at its best one,
-the greedy success at the last checkpoint, the share of commanded sub-goals reached
+the greedy success at the last checkpoint (and the greedy policy's with a memory of the
+moves tried, ``final_memory_success``: ``RunConfig.eval_memory``), the share of commanded sub-goals reached
 (``subgoals_reached``, the mean over rounds: of the policy's sub-goal commands, one
 every ``exploration.subgoal_every`` steps or after reaching one, those it reached, the
 task goal included; for the PPO baselines, which command the task goal once an episode,
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 ROW_FIELDS = ("env", "method", "seed", "final_success", "final_success_low", "final_success_high", "best_success",
-              "final_greedy_success", "subgoals_reached", "labels", "env_steps", "wall_s", "run_id", "mlflow_run_id",
+              "final_greedy_success", "final_memory_success", "subgoals_reached", "labels", "env_steps", "wall_s", "run_id", "mlflow_run_id",
               "ran")
 AGGREGATE_FIELDS = ("env", "method", "seeds", "mean_final_success", "mean_best_success", "final_success_per_seed",
                     "mean_subgoals_reached", "mean_labels")
@@ -77,11 +78,12 @@ def aggregate_table_markdown(rows: list[dict]) -> str:
 
 def runs_table_markdown(rows: list[dict]) -> str:
     """The table with one line per run."""
-    lines = ["| env | method | seed | final success [95% interval] | best success | labels | env steps | wall s | run id "
-             "| MLflow run id |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| env | method | seed | final success [95% interval] | greedy / with memory | best success | labels "
+             "| env steps | wall s | run id | MLflow run id |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         interval = f" [{_fmt(r.get('final_success_low'))}, {_fmt(r.get('final_success_high'))}]"
-        lines.append(f"| {r['env']} | {r['method']} | {r['seed']} | {_fmt(r['final_success'])}{interval} | "
+        modes = f"{_fmt(r.get('final_greedy_success'))} / {_fmt(r.get('final_memory_success'))}"
+        lines.append(f"| {r['env']} | {r['method']} | {r['seed']} | {_fmt(r['final_success'])}{interval} | {modes} | "
                      f"{_fmt(r['best_success'])} | {r['labels']} | {r['env_steps']} | {_fmt(r['wall_s'], 0)} | "
                      f"{r['run_id']} | {r['mlflow_run_id']} |")
     return "\n".join(lines) + "\n"
@@ -127,7 +129,7 @@ def results_json(rows: list[dict], curves: Mapping[str, Mapping[str, Mapping[obj
     entries = [{"env": env, "method": method, "seed": seed, "curve": [[float(x), float(y)] for x, y in curve]}
                for env, methods in (curves or {}).items() for method, seeds in methods.items()
                for seed, curve in seeds.items()]
-    return json.dumps(_json_safe({"rows": [{k: r[k] for k in ROW_FIELDS} for r in rows],
+    return json.dumps(_json_safe({"rows": [{k: r.get(k, float("nan")) for k in ROW_FIELDS} for r in rows],
                                   "aggregated": aggregate_rows(rows), "curves": entries}), indent=2) + "\n"
 
 

@@ -284,5 +284,6 @@ def log_success_curve(client: MlflowClient, run_id: str, title: str, episodes: i
     deployable = client.get_run(run_id).data.tags.get("gear.deployable_env_steps")
     png = success_curve_png(title, sampled, history("eval_success_low"), history("eval_success_high"),
                             history("eval_greedy_success_rate"),
-                            deployable_step=int(deployable) if deployable else None, episodes=episodes)
+                            deployable_step=int(deployable) if deployable else None, episodes=episodes,
+                            memory=history("eval_memory_success_rate"))
     log_bytes(client, run_id, png, *SUCCESS_CURVE_ARTIFACT)

@@ -36,9 +36,9 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
         raise RuntimeError(f"no policy checkpoint up to round {round_index} in {ctx.store.base}")
     rng = np.random.default_rng(ctx.seed_for("evaluate", round_index))
     c = ctx.config
-    run = lambda temperature: evaluate_to_precision(  # noqa: E731
+    run = lambda temperature, memory=False: evaluate_to_precision(  # noqa: E731
         ctx.make_env, policy, min(c.eval_batch, c.eval_episodes), c.eval_episodes, c.eval_half_width, rng,
-        temperature=temperature)
+        temperature=temperature, memory=memory)
     result = run(c.eval_temperature)
     metrics = result.as_metrics()
     metrics["eval_episodes"] = float(len(result.success))
@@ -49,6 +49,12 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
         metrics["eval_greedy_success_rate"] = greedy.success_rate
         metrics["eval_greedy_success_low"], metrics["eval_greedy_success_high"] = greedy.success_interval
         rollouts = {"sampled": result, "greedy": greedy}
+    if c.eval_memory:
+        remembering = run(0.0, memory=True)
+        metrics["eval_memory_episodes"] = float(len(remembering.success))
+        metrics["eval_memory_success_rate"] = remembering.success_rate
+        metrics["eval_memory_success_low"], metrics["eval_memory_success_high"] = remembering.success_interval
+        rollouts["memory"] = remembering
     if log_artifacts and not ctx.store.has_evaluation(round_index):  # a rerun after a crash wrote it already
         ctx.store.write_evaluation(round_index, evaluation_frame(ctx.run_id, round_index, env_steps, rollouts),
                                    env_steps=int(env_steps), temperature=float(ctx.config.eval_temperature))

@@ -323,11 +323,12 @@ def test_a_run_stores_every_evaluation_rollout_once(tiny_run):
     client = client_for(summary["tracking_uri"])
     for r, step in ((0, 400), (2, 1200)):
         rollouts = run.read_evaluation(r)
-        assert sorted(rollouts["mode"].unique()) == ["greedy", "sampled"]
-        assert rollouts.groupby("mode")["episode"].nunique().to_dict() == {"greedy": 3, "sampled": 3}
+        assert sorted(rollouts["mode"].unique()) == ["greedy", "memory", "sampled"]
+        assert rollouts.groupby("mode")["episode"].nunique().to_dict() == {"greedy": 3, "memory": 3, "sampled": 3}
         assert (rollouts["env_steps"] == step).all() and (rollouts["round"] == r).all()
         per_episode = rollouts.groupby(["mode", "episode"])["is_success"].any().groupby("mode").mean()
-        for mode, key in (("sampled", "eval_success_rate"), ("greedy", "eval_greedy_success_rate")):
+        for mode, key in (("sampled", "eval_success_rate"), ("greedy", "eval_greedy_success_rate"),
+                          ("memory", "eval_memory_success_rate")):
             logged = [m.value for m in client.get_metric_history(summary["mlflow_run_id"], key) if m.step == step]
             assert logged == [per_episode[mode]], (r, mode)  # the file holds the rollouts the metric counted
         steps = rollouts.groupby(["mode", "episode"]).size() - 1

@@ -328,3 +328,50 @@ def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_as_the
         assert out["policy_jitter_slid"] > 0.0 and (mode == 7).all()  # S: the move SW made there
     else:
         assert "policy_jitter_slid" not in out and (mode == 6).all()
+
+
+def test_the_untried_mode_is_the_most_likely_action_not_taken_yet():
+    from gear_core.policy import untried_mode
+
+    logits = np.array([[0.1, 3.0, 2.0, -1.0], [0.1, 3.0, 2.0, -1.0], [0.1, 3.0, 2.0, -1.0], [5.0, 1.0, 0.0, 0.0]])
+    tried = np.array([[0, 0, 0, 0], [0, 1, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1]], dtype=bool)
+    np.testing.assert_array_equal(untried_mode(logits, tried), [1, 2, 3, 0])  # all tried: the most likely
+    with pytest.raises(ValueError, match=r"tried must have the logits' shape \(4, 4\), got \(4, 3\)"):
+        untried_mode(logits, tried[:, :3])
+
+
+class _WestThenNorth:
+    """A policy whose mode is W everywhere, N its second choice, the rest far behind: from
+    rho_0 (0.4, -0.4) +- 0.02, W runs along the row to the door in the wall x = 0; a start
+    below the door's lower corner (y < -0.4) meets the wall there and pushes into it."""
+
+    def action_logits(self, states, goals):
+        logits = np.zeros((len(np.atleast_2d(states)), 9))
+        logits[:, WEST], logits[:, 3] = 5.0, 4.0
+        return logits
+
+    def act(self, states, goals, rng, temperature=0.0):
+        return self.action_logits(states, goals).argmax(axis=-1)
+
+
+def test_the_memory_mode_does_not_push_into_a_wall_for_ever():
+    """Greedy, the starts below the door's corner push W into the wall x = 0 till the horizon;
+    with a memory of the moves tried, W at the wall is taken once, then N (the second choice),
+    and W goes on through the door to the goal beyond it. Every start above the corner
+    reaches it either way, by the same moves."""
+    from gear_core.evaluation import evaluate_policy
+
+    goal = np.array([-0.3, -0.38])  # the bottom-left room, on the door's row
+    greedy = evaluate_policy(lambda: make_env("four_rooms"), _WestThenNorth(), 40, np.random.default_rng(3), goal=goal)
+    memory = evaluate_policy(lambda: make_env("four_rooms"), _WestThenNorth(), 40, np.random.default_rng(3), goal=goal,
+                             memory=True)
+    below = np.array([t[0, 1] < -0.4 for t in greedy.trajectories])
+    assert 5 <= below.sum() <= 35  # both kinds of start are there
+    np.testing.assert_array_equal(greedy.success, ~below)
+    assert memory.success.all()
+    for t, a in zip(memory.trajectories, memory.actions):  # no move taken twice from one state
+        pairs = [(tuple(np.round(s, 6)), int(x)) for s, x in zip(t[:-1], a)]
+        assert len(pairs) == len(set(pairs))
+    with pytest.raises(ValueError, match="the memory mode is greedy: temperature must be 0, got 1.0"):
+        evaluate_policy(lambda: make_env("four_rooms"), _WestThenNorth(), 2, np.random.default_rng(3), goal=goal,
+                        temperature=1.0, memory=True)
