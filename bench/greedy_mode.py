@@ -10,7 +10,8 @@ RUN_DIR is a run's folder in a local data dir (``<data-dir>/runs/<run-id>``, hol
 ``checkpoints/policy-NNNNNN.pt`` and ``run.json``). Every checkpoint is rolled out from
 rho_0 with ``gear_core.evaluation.evaluate_policy`` (the task goal commanded, the env's
 evaluation horizon), sampled at ``--temperature`` (1.0: the run's reported
-``eval_success_rate``) and greedy; the same seed for every checkpoint.
+``eval_success_rate``), greedy, and greedy with a memory of the moves tried (the run's
+``eval_memory_success_rate``); the same seed for every checkpoint.
 
 ``--centre-start`` also rolls the policy out from exactly the centre of rho_0 (the
 backward goal, on the 0.05 grid the collection's states lie on), without rho_0's noise.
@@ -165,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         cks = checkpoints(run_dir)
         chosen = [c for i, c in enumerate(cks) if i % args.every == 0 or i == len(cks) - 1]
         print(f"\n## {run_dir}  (env {env_name}, seed {cfg.get('seed')}, {args.episodes} episodes from rho_0)\n")
-        head = "| round | env steps | sampled T={:g} [95% CI] | greedy [95% CI] |".format(args.temperature)
+        head = "| round | env steps | sampled T={:g} [95% CI] | greedy [95% CI] | greedy with memory [95% CI] |".format(
+            args.temperature)
         if args.centre_start:
             head += " from the rho_0 centre: sampled / greedy |"
         if args.diagnose:
@@ -177,14 +179,15 @@ def main(argv: list[str] | None = None) -> int:
             policy, _ = policy_from_bytes(path.read_bytes())
             make = lambda: make_env(env_name)  # noqa: E731
             res = {}
-            for mode, temp in (("sampled", args.temperature), ("greedy", 0.0)):
+            for mode, temp, memory in (("sampled", args.temperature, False), ("greedy", 0.0, False),
+                                       ("memory", 0.0, True)):
                 rng = np.random.default_rng(args.seed)
-                res[mode] = int(evaluate_policy(make, policy, args.episodes, rng, temperature=temp).success.sum())
+                res[mode] = int(evaluate_policy(make, policy, args.episodes, rng, temperature=temp,
+                                                memory=memory).success.sum())
             row = {"run": str(run_dir), "seed": cfg.get("seed"), "round": r, "env_steps": steps_through_round(cfg, r),
-                   "sampled": res["sampled"] / args.episodes, "greedy": res["greedy"] / args.episodes,
-                   "episodes": args.episodes}
+                   **{mode: res[mode] / args.episodes for mode in res}, "episodes": args.episodes}
             line = (f"| {r} | {row['env_steps']} | {fmt(res['sampled'], args.episodes)} | "
-                    f"{fmt(res['greedy'], args.episodes)} |")
+                    f"{fmt(res['greedy'], args.episodes)} | {fmt(res['memory'], args.episodes)} |")
             if args.centre_start:
                 centre = make_env(env_name).backward_goal
                 c = [success_from(env_name, policy, centre, args.episodes, t, np.random.default_rng(args.seed))
@@ -200,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                 line += f" {k['stuck']} / {k['cycle']} / {k['wander']} | {acts} | {cells} |"
             print(line, flush=True)
             rows.append(row)
-        for mode in ("sampled", "greedy"):
+        for mode in ("sampled", "greedy", "memory"):
             st = stability([x[mode] for x in rows])
             first = rows[st["first_index"]]["env_steps"] if st["reached"] else None
             summary.append((str(run_dir), cfg.get("seed"), mode, st, first, rows[-1][mode]))

@@ -181,6 +181,10 @@ def cmd_run(args) -> int:
     print(f"MLflow run id:     {summary['mlflow_run_id']}")
     print(f"success from rho0: {summary['final_success_rate']:.2f} (95% interval {summary['final_success_low']:.2f}-"
           f"{summary['final_success_high']:.2f} over {summary['eval_episodes']} episodes, at {summary['env_steps']} env steps)")
+    modes = [(name, summary.get(key, float("nan"))) for name, key in
+             (("greedy", "final_greedy_success_rate"), ("greedy with memory", "final_memory_success_rate"))]
+    if any(v == v for _, v in modes):  # nan where not evaluated
+        print("  the same checkpoint: " + ", ".join(f"{name} {v:.2f}" for name, v in modes if v == v))
     print(f"labels used:       {summary['labels_used']}")
     print(f"browse the run:    {summary['ui_command']}")
     return 0

@@ -429,6 +429,8 @@ def final_summary(ctx: RunContext) -> dict:
         "final_success_low": at_final("eval_success_low"),
         "final_success_high": at_final("eval_success_high"),
         "eval_episodes": ctx.config.eval_episodes if math.isnan(episodes) else int(episodes),
+        "final_greedy_success_rate": at_final("eval_greedy_success_rate"),
+        "final_memory_success_rate": at_final("eval_memory_success_rate"),
         "env_steps": final.step if final else 0,
         "labels_used": int(len(labels)),
         "ui_command": ui_command(ctx.tracking_uri),
