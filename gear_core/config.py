@@ -85,8 +85,11 @@ class PolicyConfig:
     jitter_slides: with jitter_checked, a refused jittered state from which the stored
     move slides along a wall (or no longer slides) but ends near the stored move's end
     (the env's ``GoalEnv.slid_moves``) is trained there on the action naming the move
-    it makes: beside a wall a diagonal that slid is the straight move it made, so the
-    greedy policy there does not pick a diagonal whose slide runs in circles."""
+    it makes: beside a wall a diagonal that slid is the straight move it made. Off by
+    default: measured on Four Rooms seeds 0/1/2 (bench/RESULTS.md, "slides trained as the
+    move made") the greedy policy did no better (0.76 / 0.36 at 30k on seeds 0 and 1
+    against 0.70 / 0.49 without; seed 2 0.26 at 16k against 1.00) and seed 1 reached 0.9
+    sampled at 21k instead of 11k."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -104,7 +107,7 @@ class PolicyConfig:
     state_jitter: float | None = None
     jitter_checked: bool = True
     jitter_blocked: bool = True
-    jitter_slides: bool = True
+    jitter_slides: bool = False
 
     def __post_init__(self) -> None:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
