@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gear_core.policy import untried_mode
+from gear_core.policy import MoveMemory
 
 # the decimals to which the memory mode compares states (as loop-erased relabelling does):
 # exact revisits, as on Four Rooms' grid or a pusher whose finger moved back untouched
@@ -133,7 +133,7 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
         distances.append([info["oracle_distance"]])
         reached.append([bool(info["is_success"])])
     taken: list[list[int]] = [[] for _ in range(episodes)]
-    tried: list[dict[tuple, np.ndarray]] = [{} for _ in range(episodes)]  # state -> moves taken from it
+    memories = [MoveMemory(spec.n_actions, MEMORY_DECIMALS) for _ in range(episodes)] if memory else []
     active = np.ones(episodes, dtype=bool)
     success = np.zeros(episodes, dtype=bool)
     steps = np.zeros(episodes, dtype=np.int64)
@@ -145,11 +145,7 @@ def evaluate_policy(make_env, policy, episodes: int, rng: np.random.Generator,
         goals = np.broadcast_to(goal, states.shape)
         if memory:
             logits = policy.action_logits(states, goals)
-            keys = [tuple(np.round(s, MEMORY_DECIMALS)) for s in states]
-            marks = [tried[i].setdefault(k, np.zeros(logits.shape[1], dtype=bool)) for i, k in zip(idx, keys)]
-            actions = untried_mode(logits, np.stack(marks))
-            for m, a in zip(marks, actions):
-                m[a] = True
+            actions = [memories[i].choose(row, s) for i, row, s in zip(idx, logits, states)]
         else:
             actions = policy.act(states, goals, rng, temperature=temperature)
         for i, a in zip(idx, actions):

@@ -61,6 +61,28 @@ def untried_mode(logits: np.ndarray, tried: np.ndarray) -> np.ndarray:
     return masked.argmax(axis=-1)
 
 
+class MoveMemory:
+    """One episode's memory of the moves it took from each state it was in (states
+    compared to ``decimals``), for acting greedily without taking a move twice from one
+    state: ``choose`` returns the most likely move not taken from ``state`` yet (every
+    move taken: the most likely) and remembers it. A robot's control loop keeps one per
+    episode; the evaluation's memory mode (``gear_core.evaluation``) keeps one per rollout."""
+
+    def __init__(self, n_actions: int, decimals: int = 6) -> None:
+        self.n_actions, self.decimals = int(n_actions), int(decimals)
+        self._taken: dict[tuple, np.ndarray] = {}
+
+    def choose(self, logits: np.ndarray, state: np.ndarray) -> int:
+        logits = np.asarray(logits, dtype=np.float64)
+        if logits.shape != (self.n_actions,):
+            raise ValueError(f"logits must be one row of {self.n_actions} actions, got shape {logits.shape}")
+        taken = self._taken.setdefault(tuple(np.round(np.asarray(state, dtype=np.float64), self.decimals)),
+                                       np.zeros(self.n_actions, dtype=bool))
+        action = int(untried_mode(logits[None], taken[None])[0])
+        taken[action] = True
+        return action
+
+
 def relabel_loss(logits: torch.Tensor, actions: torch.Tensor, steps_ahead: np.ndarray, discount: float) -> torch.Tensor:
     """Cross-entropy of the taken actions, each sample weighted by
     discount**steps_ahead (normalised); discount 1 is plain GCSL's mean."""
@@ -226,4 +248,4 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     return out
 
 
-__all__ = ["GoalPolicy", "train_policy", "relabel_batch", "blocked_mode_rate", "split_blocked", "untried_mode"]
+__all__ = ["GoalPolicy", "train_policy", "relabel_batch", "blocked_mode_rate", "split_blocked", "untried_mode", "MoveMemory"]

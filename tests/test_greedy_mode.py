@@ -375,3 +375,15 @@ def test_the_memory_mode_does_not_push_into_a_wall_for_ever():
     with pytest.raises(ValueError, match="the memory mode is greedy: temperature must be 0, got 1.0"):
         evaluate_policy(lambda: make_env("four_rooms"), _WestThenNorth(), 2, np.random.default_rng(3), goal=goal,
                         temperature=1.0, memory=True)
+
+
+def test_a_move_memory_takes_each_move_once_from_a_state_then_the_most_likely():
+    from gear_core.policy import MoveMemory
+
+    memory, logits = MoveMemory(3), np.array([1.0, 3.0, 2.0])
+    here, there = np.array([0.1, 0.2]), np.array([0.1, 0.2000001])  # equal to 6 decimals
+    assert [memory.choose(logits, here), memory.choose(logits, there), memory.choose(logits, here)] == [1, 2, 0]
+    assert memory.choose(logits, here) == 1  # all taken: the most likely
+    assert memory.choose(logits, np.array([0.3, 0.2])) == 1  # another state: a fresh start
+    with pytest.raises(ValueError, match=r"logits must be one row of 3 actions, got shape \(4,\)"):
+        memory.choose(np.zeros(4), here)
