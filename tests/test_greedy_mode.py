@@ -243,20 +243,27 @@ def _walk_west_through_the_corner():
             np.repeat(np.arange(reps), len(states)))
 
 
+def _train_jittered(stream, relabel_window: int, **hooks):
+    """A small policy trained on ``stream`` (states, actions, next states, stream ids) with
+    +-0.05 jitter and the given jitter hooks: (policy, train_policy's metrics)."""
+    states, actions, next_states, streams = stream
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=400,
+                       batch_size=128, relabel_window=relabel_window, state_jitter=0.05, blocked_weight=1.0,
+                       erase_loops=False, ema_decay=0.0)
+    torch.manual_seed(0)
+    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
+    out = train_policy(policy, torch.optim.Adam(policy.parameters(), lr=3e-3), states, actions, next_states,
+                       streams, cfg, np.random.default_rng(0), **hooks)
+    return policy, out
+
+
 @pytest.mark.parametrize("with_nowhere", [True, False])
 def test_a_stored_move_that_goes_nowhere_from_its_jittered_state_is_trained_away_there(with_nowhere):
     from envs import jitter_checks
 
     keeps, nowhere, _ = jitter_checks("four_rooms")
-    states, actions, next_states, streams = _walk_west_through_the_corner()
-    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=400,
-                       batch_size=128, relabel_window=20, state_jitter=0.05, blocked_weight=1.0, erase_loops=False,
-                       ema_decay=0.0)
-    torch.manual_seed(0)
-    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
-    out = train_policy(policy, torch.optim.Adam(policy.parameters(), lr=3e-3), states, actions, next_states,
-                       streams, cfg, np.random.default_rng(0), jitter_keeps=keeps,
-                       goes_nowhere=nowhere if with_nowhere else None)
+    policy, out = _train_jittered(_walk_west_through_the_corner(), 20, jitter_keeps=keeps,
+                                  goes_nowhere=nowhere if with_nowhere else None)
     below = np.array([[0.03, -0.415], [0.02, -0.42], [0.04, -0.41]])  # W goes nowhere from here
     on_row = np.array([[0.20, -0.40], [0.15, -0.40]])  # W moves on from here
     goal = np.array([-0.2, -0.4])
@@ -309,15 +316,10 @@ def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_as_the
     from envs import jitter_checks
 
     keeps, nowhere, slid = jitter_checks("four_rooms")
-    states, actions, next_states, streams = _walk_south_west_past_the_wall()
-    cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=10), updates_per_round=400,
-                       batch_size=128, relabel_window=5, state_jitter=0.05, blocked_weight=1.0, erase_loops=False,
-                       ema_decay=0.0)
-    torch.manual_seed(0)
-    policy = GoalPolicy((-0.6, -0.6), (0.6, 0.6), 9, cfg, seed=0)
-    out = train_policy(policy, torch.optim.Adam(policy.parameters(), lr=3e-3), states, actions, next_states,
-                       streams, cfg, np.random.default_rng(0), jitter_keeps=keeps, goes_nowhere=nowhere,
-                       slid_moves=slid if with_slides else None)
+    stream = _walk_south_west_past_the_wall()
+    policy, out = _train_jittered(stream, 5, jitter_keeps=keeps, goes_nowhere=nowhere,
+                                  slid_moves=slid if with_slides else None)
+    states = stream[0]
     beside = np.array([[0.01, -0.16], [0.015, -0.14], [0.01, -0.12]])  # SW slides S from here
     goal = np.array([-0.2, -0.25])
     with torch.no_grad():
