@@ -69,6 +69,7 @@ def read_run(data_dir: Path, run_id: str, extra: tuple[str, ...] = ()) -> dict:
     rid = state["mlflow_run_id"]
     hist = lambda key: {m.step: m.value for m in client.get_metric_history(rid, key)}  # noqa: E731
     return {"success": hist("eval_success_rate"), "greedy": hist("eval_greedy_success_rate"),
+            "memory": hist("eval_memory_success_rate"),
             "lo": hist("eval_success_low"), "hi": hist("eval_success_high"), "labels": hist("labels_total"),
             **{key: hist(key) for key in extra}}
 
@@ -84,6 +85,7 @@ def summarise(row: dict) -> dict:
         "first_greedy": row["greedy"].get(first) if first is not None else None,
         "min_after": min(after) if after else None,
         "final": row["success"][steps[-1]] if steps else None, "final_greedy": row["greedy"].get(steps[-1]) if steps else None,
+        "final_memory": row.get("memory", {}).get(steps[-1]) if steps else None,
         "labels_total": labels_at(steps[-1]) if steps else 0, "curve": [(s, row["success"][s]) for s in steps],
     }
 
@@ -99,7 +101,7 @@ def dollars(labels: float) -> float:
 
 def table(rows: list[dict]) -> str:
     lines = ["| variant | seed | env steps to 0.9 | labels then | success there [95% CI] | greedy there | "
-             "lowest after | final (greedy) | labels at end | $ to 0.9 | wall s |",
+             "lowest after | final (greedy, with memory) | labels at end | $ to 0.9 | wall s |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         s = summarise(row)
@@ -108,7 +110,7 @@ def table(rows: list[dict]) -> str:
         first_rate = row["success"].get(s["first_steps"]) if s["first_steps"] is not None else None
         lines.append(f"| {row['variant']} | {row['seed']} | {f(s['first_steps'], '{:.0f}')} | "
                      f"{f(s['first_labels'], '{:.0f}')} | {f(first_rate)} {ci} | {f(s['first_greedy'])} | "
-                     f"{f(s['min_after'])} | {f(s['final'])} ({f(s['final_greedy'])}) | {s['labels_total']:.0f} | "
+                     f"{f(s['min_after'])} | {f(s['final'])} ({f(s['final_greedy'])}, {f(s['final_memory'])}) | {s['labels_total']:.0f} | "
                      f"{f(dollars(s['first_labels']) if s['first_labels'] is not None else None)} | {row['wall_s']:.0f} |")
     return "\n".join(lines)
 

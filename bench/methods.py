@@ -29,15 +29,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def methods_table(rows: list[dict], curves: dict, steps: int) -> str:
     """The benchmark's table, one line per method, from the sweep's rows and curves."""
     lines = ["| method | final success (mean) | per seed | best checkpoint (mean) | greedy final (mean) | "
-             "mean over last 2/3 of checkpoints | labels | wall s |", "|---|---|---|---|---|---|---|---|"]
+             "greedy with memory final (mean) | mean over last 2/3 of checkpoints | labels | wall s |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for method in dict.fromkeys(r["method"] for r in rows):
         runs = sorted((r for r in rows if r["method"] == method), key=lambda r: r["seed"])
         late = [statistics.mean([v for s, v in curves[r["env"]][method][r["seed"]] if s >= steps / 3] or [float("nan")])
                 for r in runs]
-        mean = lambda key: statistics.mean(r[key] for r in runs)  # noqa: E731
+        mean = lambda key: statistics.mean(r.get(key, float("nan")) for r in runs)  # noqa: E731
         per_seed = ", ".join(f"{r['final_success']:.1f}" for r in runs)
         lines.append(f"| {method} | {mean('final_success'):.2f} | {per_seed} | {mean('best_success'):.2f} | "
-                     f"{mean('final_greedy_success'):.2f} | {statistics.mean(late):.2f} | {mean('labels'):.0f} | "
+                     f"{mean('final_greedy_success'):.2f} | {mean('final_memory_success'):.2f} | {statistics.mean(late):.2f} | {mean('labels'):.0f} | "
                      f"{mean('wall_s'):.0f} |")
     return "\n".join(lines)
 
