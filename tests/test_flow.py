@@ -130,7 +130,8 @@ def test_the_success_curve_figure_is_logged_and_drawn_from_the_evaluations(tiny_
 
     again = success_curve_png("four_rooms / gear / seed 3", history("eval_success_rate"), history("eval_success_low"),
                               history("eval_success_high"), history("eval_greedy_success_rate"),
-                              deployable_step=int(run.data.tags["gear.deployable_env_steps"]), episodes=3)
+                              deployable_step=int(run.data.tags["gear.deployable_env_steps"]), episodes=3,
+                              memory=history("eval_memory_success_rate"))
     (tmp_path / "again.png").write_bytes(again)
     assert np.array_equal(imread(tmp_path / "again.png"), image)
     blank = success_curve_png("four_rooms / gear / seed 3", [(400, 0.5), (1200, 1.0)])
