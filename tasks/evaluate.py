@@ -21,6 +21,14 @@ from tasks.models import latest_key, load_latest_policy
 from tasks.records import record_name, write_metrics_record
 
 
+def mode_metrics(mode: str, result) -> dict[str, float]:
+    """``eval_<mode>_episodes``, ``_success_rate`` and its Wilson bounds ``_success_low`` /
+    ``_success_high``: a mode evaluated beside the reported one."""
+    low, high = result.success_interval
+    return {f"eval_{mode}_episodes": float(len(result.success)), f"eval_{mode}_success_rate": result.success_rate,
+            f"eval_{mode}_success_low": low, f"eval_{mode}_success_high": high}
+
+
 @task(name="evaluate", cache_policy=NO_CACHE, retries=1, retry_condition_fn=never_retry_corruption)
 def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: bool = True) -> dict:
     """Evaluates round ``round_index``'s policy; an evaluation that finished before a
@@ -44,17 +52,12 @@ def evaluate(ctx: RunContext, round_index: int, env_steps: int, log_artifacts: b
     metrics["eval_episodes"] = float(len(result.success))
     rollouts = {"greedy": result}
     if c.eval_temperature > 0:
-        greedy = run(0.0)
-        metrics["eval_greedy_episodes"] = float(len(greedy.success))
-        metrics["eval_greedy_success_rate"] = greedy.success_rate
-        metrics["eval_greedy_success_low"], metrics["eval_greedy_success_high"] = greedy.success_interval
-        rollouts = {"sampled": result, "greedy": greedy}
+        rollouts = {"sampled": result, "greedy": run(0.0)}
     if c.eval_memory:
-        remembering = run(0.0, memory=True)
-        metrics["eval_memory_episodes"] = float(len(remembering.success))
-        metrics["eval_memory_success_rate"] = remembering.success_rate
-        metrics["eval_memory_success_low"], metrics["eval_memory_success_high"] = remembering.success_interval
-        rollouts["memory"] = remembering
+        rollouts["memory"] = run(0.0, memory=True)
+    for mode in ("greedy", "memory"):  # the modes logged beside the reported one
+        if mode in rollouts and rollouts[mode] is not result:
+            metrics.update(mode_metrics(mode, rollouts[mode]))
     if log_artifacts and not ctx.store.has_evaluation(round_index):  # a rerun after a crash wrote it already
         ctx.store.write_evaluation(round_index, evaluation_frame(ctx.run_id, round_index, env_steps, rollouts),
                                    env_steps=int(env_steps), temperature=float(ctx.config.eval_temperature))
