@@ -21,6 +21,11 @@ each failed episode by how it ends: ``stuck`` (its last step did not move the ro
 argmax action at the final state is blocked, e.g. a push straight into a wall, or the
 no-op), ``cycle`` (the robot moves, but revisits the states of its last 20 steps: a loop of
 period >= 2), ``wander`` (neither).
+
+``--endings`` rolls the sampled policy out again (the reported rate's mode) and counts
+where its failed episodes end: the final state's goal dimensions (the env's
+``goal_dims``: the puck on the pusher) rounded to ``--cell`` (0.05), the most common
+first, e.g. pucks parked between the pusher's walls.
 """
 
 from __future__ import annotations
@@ -73,8 +78,10 @@ def stability(rates: list[float], first: float = 0.9, floor: float = 0.8) -> dic
     return {"reached": True, "first_index": hit, "min_after": min(after), "ok": min(after) >= floor}
 
 
-def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.random.Generator) -> dict:
-    """Greedy rollouts from rho_0 with their trajectories; failures sorted by how they end."""
+def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.random.Generator,
+                             temperature: float = 0.0, cell_side: float = 0.05) -> dict:
+    """Rollouts from rho_0 (greedy by default) with their trajectories; failures sorted by
+    how they end, and counted by the cell (of side ``cell_side``) their goal dimensions end in."""
     envs = [make_env(env_name) for _ in range(episodes)]
     spec = envs[0].spec_
     goal = envs[0].forward_goal
@@ -89,7 +96,7 @@ def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.rando
         if idx.size == 0:
             break
         states = np.stack([envs[i].state for i in idx])
-        actions = policy.act(states, np.broadcast_to(goal, states.shape), rng, temperature=0.0)
+        actions = policy.act(states, np.broadcast_to(goal, states.shape), rng, temperature=temperature)
         for i, a in zip(idx, actions):
             _, _, _, _, info = envs[i].step(int(a))
             trajs[i].append(envs[i].state.copy())
@@ -100,11 +107,15 @@ def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.rando
     stuck_actions: dict[str, int] = {}
     stuck_cells: dict[tuple, int] = {}
     names = getattr(spec, "action_names", None) or tuple(str(a) for a in range(spec.n_actions))
+    dims = list(spec.goal_dims) if spec.goal_dims else list(range(len(goal)))
+    endings: dict[str, int] = {}
     for i in range(episodes):
         if not active[i]:
             kinds["success"] += 1
             continue
         tr = np.asarray(trajs[i])
+        end = str(tuple(round(float(x), 3) for x in np.round(tr[-1][dims] / cell_side) * cell_side))
+        endings[end] = endings.get(end, 0) + 1
         if np.linalg.norm(tr[-1] - tr[-2]) <= 1e-9:
             kinds["stuck"] += 1
             name = names[acts[i][-1]]
@@ -116,7 +127,8 @@ def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.rando
         else:
             kinds["wander"] += 1
     return {"kinds": kinds, "stuck_actions": stuck_actions,
-            "stuck_cells": dict(sorted(stuck_cells.items(), key=lambda kv: -kv[1])[:5])}
+            "stuck_cells": dict(sorted(stuck_cells.items(), key=lambda kv: -kv[1])[:5]),
+            "endings": dict(sorted(endings.items(), key=lambda kv: -kv[1])[:5])}
 
 
 def success_from(env_name: str, policy, start: np.ndarray, episodes: int, temperature: float,
@@ -152,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--temperature", type=float, default=1.0, help="the sampled evaluation's temperature")
     ap.add_argument("--every", type=int, default=1, help="evaluate every n-th checkpoint (and the last)")
     ap.add_argument("--diagnose", action="store_true", help="sort the greedy failures by how they end")
+    ap.add_argument("--endings", action="store_true",
+                    help="count where the sampled policy's failed episodes end (goal dimensions, rounded to --cell)")
+    ap.add_argument("--cell", type=float, default=0.05, help="the cell side --endings rounds to")
     ap.add_argument("--centre-start", action="store_true",
                     help="also roll out from exactly the centre of rho_0 (no start noise), sampled and greedy")
     ap.add_argument("--seed", type=int, default=12345)
@@ -172,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
             head += " from the rho_0 centre: sampled / greedy |"
         if args.diagnose:
             head += " greedy failures: stuck / cycle / wander | stuck on (action: n) | stuck at (state: n) |"
+        if args.endings:
+            head += " sampled failures end at (goal dims: n) |"
         print(head)
         print("|---" * (head.count("|") - 1) + "|")
         rows = []
@@ -201,6 +218,11 @@ def main(argv: list[str] | None = None) -> int:
                 acts = ", ".join(f"{a}: {n}" for a, n in sorted(d["stuck_actions"].items(), key=lambda kv: -kv[1]))
                 cells = ", ".join(f"{c}: {n}" for c, n in d["stuck_cells"].items())
                 line += f" {k['stuck']} / {k['cycle']} / {k['wander']} | {acts} | {cells} |"
+            if args.endings:
+                d = classify_greedy_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed),
+                                             temperature=args.temperature, cell_side=args.cell)
+                row["sampled_endings"] = d["endings"]
+                line += " " + (", ".join(f"{c}: {n}" for c, n in d["endings"].items()) or "-") + " |"
             print(line, flush=True)
             rows.append(row)
         for mode in ("sampled", "greedy", "memory"):
