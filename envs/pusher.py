@@ -19,8 +19,16 @@ the 4-D state is the full state, ``_set_state`` is exact and a step is a functio
 (state, action) alone (solver warm start is disabled for the same reason). A push that
 would squeeze the puck into a wall deeper than 5 mm is refused (the state is kept).
 
-Oracle (GEAR): ``r = max(|puck - finger|, 0.05) + |puck - goal puck|``; success when the
-puck is within 0.05 of the goal's puck (the hand's goal position is not part of it).
+Oracle (the synthetic human): ``r = max(|puck - finger|, 0.05) + path(puck, goal puck)``,
+``path`` the length of the shortest way the puck's centre can take round the walls (each
+wall grown by the puck's radius less the 5 mm a push may press it in;
+:class:`envs.occupancy.GeodesicDistance` on a 5 mm grid, exact Euclidean where the two
+see each other). GEAR's code used the straight line ``|puck - goal puck|`` instead
+(``PusherEnv(oracle="straight")``, :func:`pusher_oracle`): with it the puck parked between
+the walls at (0.05, 0.70), 0.13 from the goal, is "closer" than the same puck pushed down
+to the gap under wall 2 (0.22), though the way on leads through that gap; a person who
+sees the walls answers the other way, and so does ``paths``, the default. Success when
+the puck is within 0.05 of the goal's puck (the hand's goal position is not part of it).
 rho_0: hand (-0.15, 0.45), puck (-0.15, 0.55), each plus uniform noise of +-0.01 per
 axis (clipped into range).
 
@@ -46,6 +54,7 @@ import numpy as np
 
 from envs.base import EnvSpec, GoalEnv, move_meanings
 from envs.mujoco_render import SceneRenderer
+from envs.occupancy import GeodesicDistance, OccupancyGrid, inflate_boxes
 
 XML_PATH = Path(__file__).with_name("pusher.xml")
 HAND_LOW = np.array([-0.3, 0.45])
@@ -60,6 +69,8 @@ MIN_FINGER_DIST = 0.05
 SUCCESS_RADIUS = 0.05
 MAX_WALL_PENETRATION = 0.005
 RHO0_NOISE = 0.01
+ORACLES = ("paths", "straight")
+PATH_GRID = 0.005  # the oracle's grid for the puck's way round the walls (m)
 HAND_Z = 0.0
 OFFSTAGE_XY = (5.0, 5.0)  # where finger and puck go for an image without them (outside the view)
 OFFSTAGE_Z = -1.0
@@ -103,20 +114,44 @@ def circle_box_depth(centres: np.ndarray, radius: float, boxes: np.ndarray) -> n
     return np.max(radius - (outside + inside), axis=-1)
 
 
-def pusher_oracle(states: np.ndarray, goals: np.ndarray) -> np.ndarray:
-    """GEAR's pusher distance, broadcast over leading axes."""
+def pusher_oracle(states: np.ndarray, goals: np.ndarray, puck_paths: GeodesicDistance | None = None) -> np.ndarray:
+    """The pusher's distance, broadcast over leading axes: the finger's distance to the
+    puck (floored at 0.05) plus the puck's to the goal's puck, along ``puck_paths`` (a
+    :func:`puck_paths` model: round the walls) or, without it, in a straight line (GEAR's)."""
     states = np.asarray(states, dtype=np.float64)
     goals = np.asarray(goals, dtype=np.float64)
     finger = np.linalg.norm(states[..., 2:4] - states[..., 0:2], axis=-1)
-    to_goal = np.linalg.norm(states[..., 2:4] - goals[..., 2:4], axis=-1)
+    if puck_paths is None:
+        to_goal = np.linalg.norm(states[..., 2:4] - goals[..., 2:4], axis=-1)
+    else:
+        to_goal = puck_paths(states[..., 2:4], goals[..., 2:4])
     return np.maximum(finger, MIN_FINGER_DIST) + to_goal
+
+
+_PUCK_PATHS: dict[bytes, GeodesicDistance] = {}
+
+
+def puck_paths(walls: np.ndarray) -> GeodesicDistance:
+    """Shortest-way lengths of the puck's centre over the puck's range round ``walls``
+    (rows cx, cy, hx, hy), each grown by the puck's radius less the push's allowed
+    penetration (so no state the env can reach lies inside one); built once per layout
+    and process (a few tenths of a second)."""
+    key = np.asarray(walls, dtype=np.float64).tobytes()
+    if key not in _PUCK_PATHS:
+        grown = inflate_boxes(walls, PUCK_RADIUS - MAX_WALL_PENETRATION)
+        grid = OccupancyGrid.from_boxes(tuple(PUCK_LOW), tuple(PUCK_HIGH), PATH_GRID, grown)
+        _PUCK_PATHS[key] = GeodesicDistance(grid, grown, corner_margin=PATH_GRID)
+    return _PUCK_PATHS[key]
 
 
 class PusherEnv(GoalEnv):
     spec_ = PUSHER_SPEC
 
-    def __init__(self, render_mode: str | None = "rgb_array") -> None:
+    def __init__(self, render_mode: str | None = "rgb_array", oracle: str = "paths") -> None:
+        if oracle not in ORACLES:
+            raise ValueError(f"unknown pusher oracle {oracle!r}; accepted: {', '.join(ORACLES)}")
         super().__init__(render_mode=render_mode)
+        self.oracle = oracle
         self.model = mujoco.MjModel.from_xml_path(str(XML_PATH))
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -127,6 +162,7 @@ class PusherEnv(GoalEnv):
         self.walls = np.array([
             [*m.geom(name).pos[:2], *m.geom(name).size[:2]] for name in ("wall_1", "wall_2")
         ])
+        self._puck_paths = puck_paths(self.walls) if oracle == "paths" else None
         self._renderer: SceneRenderer | None = None
         self._set_state(RESET_STATE)
 
@@ -189,7 +225,7 @@ class PusherEnv(GoalEnv):
 
     # ---- the synthetic human ----------------------------------------------------------
     def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        return pusher_oracle(states, goals)
+        return pusher_oracle(states, goals, self._puck_paths)
 
     def is_success(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         states = np.asarray(states, dtype=np.float64)

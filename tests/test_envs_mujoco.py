@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from envs import available_envs, make_env
 from envs.kitchen import EE_HIGH, JOINT_RANGE, START_EE, KitchenEnv, hook_point, kitchen_oracle
 from envs.locobot import FORWARD, NOOP, ROTATE_CCW, ROTATE_CW, ROBOT_RADIUS, LocobotEnv, wrap_theta
-from envs.occupancy import OccupancyGrid, distance_field, segments_hit_boxes
+from envs.occupancy import OccupancyGrid, distance_field, inflate_boxes, segments_hit_boxes
 from envs.pusher import PusherEnv, pusher_oracle
 
 ENV_CLASSES = {"locobot": LocobotEnv, "pusher": PusherEnv, "kitchen": KitchenEnv}
@@ -301,15 +301,45 @@ def test_pusher_random_policy_explores_and_stays_in_bounds(envs):
 
 def test_pusher_oracle_and_success_in_closed_form(envs):
     env = envs["pusher"]
-    s = np.array([0.0, 0.6, 0.1, 0.6])
-    g = np.array([0.3, 0.5, 0.1, 0.7])
-    assert pusher_oracle(s, g) == pytest.approx(0.1 + 0.1)
-    s_touch = np.array([0.08, 0.6, 0.1, 0.6])
+    s = np.array([0.0, 0.6, 0.2, 0.6])
+    g = np.array([0.3, 0.5, 0.2, 0.7])
+    assert pusher_oracle(s, g) == pytest.approx(0.2 + 0.1)
+    assert env.oracle_distance(s, g) == pytest.approx(0.2 + 0.1)  # in sight: the straight line
+    s_touch = np.array([0.18, 0.6, 0.2, 0.6])
     assert env.oracle_distance(s_touch, g) == pytest.approx(0.05 + 0.1)  # finger term floored at 0.05
-    assert env.is_success(np.array([0.3, 0.7, 0.1, 0.66]), g)  # puck 0.04 away; hand ignored
-    assert not env.is_success(np.array([0.1, 0.7, 0.1, 0.64]), g)
+    assert env.is_success(np.array([0.3, 0.7, 0.2, 0.66]), g)  # puck 0.04 away; hand ignored
+    assert not env.is_success(np.array([0.1, 0.7, 0.2, 0.64]), g)
     env.reset(options={"state": np.array([0.1, 0.6, 0.15, 0.68]), "goal": env.forward_goal})
     assert env._info()["is_success"] is True
+
+
+def test_pusher_oracle_goes_round_the_walls(envs):
+    """The default oracle measures the puck's way round the walls: from between the walls
+    at (0.05, 0.70) down past wall 2's lower corners (grown by the puck's radius less the
+    5 mm a push may press it in, 0.015: at x 0.06 and 0.14, y 0.535) and up to the goal:
+    0.170 + 0.090 + 0.154 = 0.414 in closed form (the grid's 5 mm cells add at most a few
+    mm). The straight line (GEAR's) says 0.13, and puts this parked puck ahead of the same
+    puck pushed down to the gap, which the way on goes through."""
+    env = envs["pusher"]
+    goal = np.asarray(env.forward_goal)
+    parked = np.array([0.05, 0.65, 0.05, 0.70])  # finger 0.05 from the puck: the floor
+    in_gap = np.array([0.05, 0.45, 0.05, 0.50])
+    way = np.hypot(0.005, 0.17) + 0.09 + np.hypot(0.035, 0.15)
+    assert env.oracle_distance(parked, goal) == pytest.approx(0.05 + way, abs=0.006)
+    assert env.oracle_distance(in_gap, goal) < env.oracle_distance(parked, goal)
+    assert pusher_oracle(in_gap, goal) > pusher_oracle(parked, goal)
+    straight = PusherEnv(oracle="straight")
+    assert straight.oracle_distance(parked, goal) == pytest.approx(0.05 + np.hypot(0.13, 0.02))
+    # never shorter than the straight line, exact where the puck sees the goal
+    rng = np.random.default_rng(0)
+    states = rng.uniform((-0.3, 0.45, -0.26, 0.49), (0.3, 0.75, 0.26, 0.71), size=(2000, 4))
+    goals = np.broadcast_to(goal, states.shape)
+    assert np.all(env.oracle_distance(states, goals) >= pusher_oracle(states, goals) - 1e-12)
+    sees = ~segments_hit_boxes(states[:, 2:], goals[:, 2:], inflate_boxes(env.walls, 0.015))
+    assert sees.sum() > 100
+    np.testing.assert_allclose(env.oracle_distance(states[sees], goals[sees]), pusher_oracle(states[sees], goals[sees]))
+    with pytest.raises(ValueError, match="unknown pusher oracle 'geodesic'; accepted: paths, straight"):
+        PusherEnv(oracle="geodesic")
 
 
 def test_pusher_teleop_takes_the_puck_around_both_walls_and_back(envs):
