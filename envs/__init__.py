@@ -24,12 +24,19 @@ def available_envs() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_env(name: str) -> GoalEnv:
-    """Build the env registered as ``name``; unknown names get a clear error."""
+def make_env(name: str, oracle: str = "") -> GoalEnv:
+    """Build the env registered as ``name``, with its synthetic human ``oracle`` (one of
+    its spec's ``oracles``; empty: the env's default); unknown names get a clear error."""
     _load_builtin()
     if name not in _REGISTRY:
         raise ValueError(f"unknown env {name!r}; accepted: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name]()
+    if not oracle:
+        return _REGISTRY[name]()
+    accepted = env_spec(name).oracles
+    if oracle not in accepted:
+        raise ValueError(f"unknown oracle {oracle!r} for env {name!r}; accepted: "
+                         f"{', '.join(accepted) if accepted else 'none (the env has one, left empty)'}")
+    return _REGISTRY[name](oracle=oracle)
 
 
 def env_spec(name: str) -> EnvSpec:

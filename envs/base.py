@@ -62,6 +62,8 @@ class EnvSpec:
         (state units, every dimension; 0: none).
     density_kind: the reachability model of ``gear`` when the config does not set
         ``density.kind`` (the paper: tabular, autoregressive on Kitchen).
+    oracles: the synthetic humans (oracle distances) the env can be built with, by the
+        name a run's ``oracle`` gives, the default first (empty: one, unnamed).
     """
 
     name: str
@@ -86,6 +88,7 @@ class EnvSpec:
     labels_per_round: int = 100
     state_jitter: float = 0.0
     density_kind: str = "tabular"
+    oracles: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         d = len(self.state_low)

@@ -91,6 +91,7 @@ PUSHER_SPEC = EnvSpec(
     success_threshold=SUCCESS_RADIUS,
     stop_threshold=0.05,
     density_bins=(5, 5, 5, 5),
+    oracles=ORACLES,
     goal_dims=(2, 3),
     forward_goal=(0.16, 0.68, 0.18, 0.68),
     backward_goal=(-0.15, 0.52, -0.15, 0.5),

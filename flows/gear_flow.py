@@ -87,6 +87,9 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     if not any(k == "density.kind" or k == "density" for k in (overrides or {})) and spec.density_kind != config.density.kind:
         config = replace(config, density=replace(config.density, kind=spec.density_kind))  # the env's choice
     state_dim = spec.state_dim
+    if config.oracle and config.oracle not in spec.oracles:
+        raise ValueError(f"oracle={config.oracle!r}: env {env!r} accepts "
+                         f"{', '.join(spec.oracles) if spec.oracles else 'none (it has one; leave oracle empty)'}")
     if config.demos and not has_teleop(env):
         raise ValueError(f"demos={config.demos}: env {env!r} has no teleoperation script; "
                          f"envs that take demos: {', '.join(teleop_envs()) or 'none'}")
@@ -233,6 +236,7 @@ def effective_params(config: RunConfig) -> dict[str, str]:
         "effective.labels_per_round": str(config.labels_each_round(spec.labels_per_round)),
         "effective.max_labels": str(config.label_cap(spec.label_budget)),
         "effective.policy.state_jitter": str(config.policy_state_jitter(spec.state_jitter)),
+        "effective.oracle": config.oracle or (spec.oracles[0] if spec.oracles else "the env's"),
         "env.state_dim": str(spec.state_dim), "env.n_actions": str(spec.n_actions),
         "env.eval_horizon": str(spec.eval_horizon), "env.success_threshold": str(spec.success_threshold),
         "env.stop_threshold": str(spec.stop_threshold), "env.forward_goal": str(spec.forward_goal),

@@ -337,6 +337,9 @@ LEGACY_VALUES: dict[str, dict] = {
                "jitter_blocked": False, "jitter_slides": False},
     "exploration": {"keep_blocked": False},
 }
+# The oracle a run stored before ``RunConfig.oracle`` existed used, by env (others: the
+# env's only one).
+LEGACY_ORACLES: dict[str, str] = {"pusher": "straight"}
 
 
 @dataclass(frozen=True)
@@ -367,6 +370,11 @@ class RunConfig:
         states) or ``ranked`` (among the states the latest proximity model ranks
         closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py).
     label_top_fraction: with ``ranked``, the share of the pool that counts as "closest".
+    oracle: the env's synthetic human (its ``EnvSpec.oracles``: the oracle distance the
+        oracle labeller, FBRL's reward and the logged distances use); empty, the default:
+        the env's own. The pusher: ``paths`` (the puck's way round the walls, its
+        default) or ``straight`` (GEAR's straight line; runs stored before the choice
+        existed ran it and resume with it).
     oracle_noise: probability the oracle labeller flips an answer.
     eval_every_rounds: checkpoint evaluation from rho_0 every this many rounds.
     eval_episodes / eval_batch / eval_half_width: each evaluation (sampled and greedy
@@ -401,6 +409,7 @@ class RunConfig:
     max_labels: int | None = None
     label_queries: str = "random"
     label_top_fraction: float = 0.1
+    oracle: str = ""
     oracle_noise: float = 0.0
     eval_every_rounds: int = 5
     eval_episodes: int = 100
@@ -543,6 +552,7 @@ class RunConfig:
             return NetworkConfig(hidden=tuple(x["hidden"]), fourier_scale=x["fourier_scale"])
 
         d = dict(d)
+        d.setdefault("oracle", LEGACY_ORACLES.get(d.get("env"), ""))  # stored before the choice: the old one
         pol = dict(d.pop("policy"))
         pol["network"] = net(pol["network"])
         prox = dict(d.pop("proximity"))

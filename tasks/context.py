@@ -45,7 +45,7 @@ class RunContext:
         return client_for(self.tracking_uri)
 
     def make_env(self):
-        return make_env(self.config.env)
+        return make_env(self.config.env, self.config.oracle)
 
     @property
     def spec(self) -> EnvSpec:

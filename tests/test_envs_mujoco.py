@@ -458,3 +458,30 @@ def test_every_env_is_a_registered_gymnasium_id_that_passes_check_env():
                 break
         assert truncated or terminated  # the time limit ends an episode at the env's length
         env.close()
+
+
+def test_a_run_chooses_the_pusher_s_oracle_and_stored_runs_keep_the_straight_line():
+    """``RunConfig.oracle`` picks the synthetic human the run's envs are built with; an
+    env without that oracle is refused before any work, naming what it accepts; a run
+    stored before the field existed resumes with the oracle it ran (the straight line)."""
+    from flows.gear_flow import build_config, effective_params
+    from gear_core.config import RunConfig
+
+    cfg = build_config("pusher", "gear", "oracle", 3000, 0, {"oracle": "straight"})
+    env = make_env(cfg.env, cfg.oracle)
+    assert env.oracle == "straight" and make_env("pusher").oracle == "paths"
+    parked = np.array([0.05, 0.65, 0.05, 0.70])
+    assert env.oracle_distance(parked, np.asarray(env.forward_goal)) == pytest.approx(pusher_oracle(parked, env.forward_goal))
+    assert effective_params(cfg)["effective.oracle"] == "straight"
+    assert effective_params(build_config("pusher", "gear", "oracle", 3000, 0, {}))["effective.oracle"] == "paths"
+    with pytest.raises(ValueError, match="oracle='paths': env 'four_rooms' accepts none"):
+        build_config("four_rooms", "gear", "oracle", 3000, 0, {"oracle": "paths"})
+    with pytest.raises(ValueError, match="oracle='geodesic': env 'pusher' accepts paths, straight"):
+        build_config("pusher", "gear", "oracle", 3000, 0, {"oracle": "geodesic"})
+    with pytest.raises(ValueError, match="unknown oracle 'paths' for env 'locobot'"):
+        make_env("locobot", "paths")
+    stored = RunConfig(env="pusher").to_dict()
+    del stored["oracle"]  # as run.json held it before the field
+    assert RunConfig.from_dict(stored).oracle == "straight"
+    stored["env"] = "four_rooms"
+    assert RunConfig.from_dict(stored).oracle == ""
