@@ -16,6 +16,7 @@ configuration space where every obstacle is inflated by the robot radius.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -209,6 +210,8 @@ class GeodesicDistance:
         self.max_cached_fields = max_cached_fields
         self._nearest_free = grid.nearest_free_cell()
         self._fields: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._box_rows = [tuple(float(v) for v in row) for row in self.boxes]
+        self._goal_legs: tuple | None = None
         corners = box_corners(self.boxes, corner_margin)
         low, high = np.asarray(grid.low), np.asarray(grid.high)
         inside = np.all((corners > low) & (corners < high), axis=-1)
@@ -250,10 +253,44 @@ class GeodesicDistance:
         rest = self._corner_fields[:, self._free_cells(a)].T  # (n, corners)
         return np.min(np.where(sees, leg + rest, np.inf), axis=-1)
 
+    def _one_pair(self, a: np.ndarray, b: np.ndarray) -> float:
+        """The distance of one pair (what an env step asks), as ``__call__`` computes it
+        but without numpy's cost per call on tiny arrays: the line of sight in plain
+        Python, and ``b``'s legs to the corners kept while ``b`` (the commanded goal)
+        stays the same."""
+        ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+        straight = math.hypot(ax - bx, ay - by)
+        if not _segment_hits_any(ax, ay, bx, by, self._box_rows):
+            return straight
+        cached = self._goal_legs  # one read: (goal, legs) is replaced whole, never mutated
+        if cached is None or cached[0] != (bx, by):
+            if len(self.corners):
+                sees = ~segments_hit_boxes(b[None, :], self.corners, self.boxes)
+                legs = np.where(sees, np.linalg.norm(self.corners - b, axis=-1), np.inf)
+            else:
+                legs = np.zeros(0)
+            cached = ((bx, by), legs)
+            self._goal_legs = cached
+        cell = self._free_cell_of(ax, ay)
+        value = float(np.min(cached[1] + self._corner_fields[:, cell])) if len(cached[1]) else math.inf
+        if not math.isfinite(value):
+            value = float(self.field_from(self._free_cell_of(bx, by))[cell])
+        return max(value, straight)
+
+    def _free_cell_of(self, x: float, y: float) -> int:
+        """``_free_cells`` of one point, in plain Python."""
+        g = self.grid
+        nx, ny = g.shape
+        i = min(max(math.floor((x - g.low[0]) / g.resolution), 0), nx - 1)
+        j = min(max(math.floor((y - g.low[1]) / g.resolution), 0), ny - 1)
+        return int(self._nearest_free[i * ny + j])
+
     def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Distance between points a (..., 2) and b (..., 2), broadcast."""
         a, b = np.broadcast_arrays(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
         shape = a.shape[:-1]
+        if shape == ():
+            return np.asarray(self._one_pair(a, b))
         a = a.reshape(-1, 2)
         b = b.reshape(-1, 2)
         out = np.linalg.norm(a - b, axis=-1)
@@ -273,6 +310,26 @@ class GeodesicDistance:
             # the path can never be shorter than the straight line
             out[blocked] = np.maximum(vals, out[blocked])
         return out.reshape(shape)
+
+
+def _segment_hits_any(px: float, py: float, qx: float, qy: float, boxes: list[tuple]) -> bool:
+    """``segments_hit_boxes`` for one segment, in plain Python (the same slab test)."""
+    dx, dy = qx - px, qy - py
+    for cx, cy, hx, hy in boxes:
+        enter, leave = 0.0, 1.0
+        for p, d, lo, hi in ((px, dx, cx - hx, cx + hx), (py, dy, cy - hy, cy + hy)):
+            if d == 0.0:
+                if not lo < p < hi:
+                    enter = math.inf
+                    break
+            else:
+                t1, t2 = (lo - p) / d, (hi - p) / d
+                if t1 > t2:
+                    t1, t2 = t2, t1
+                enter, leave = max(enter, t1), min(leave, t2)
+        if enter < leave - 1e-12:
+            return True
+    return False
 
 
 def _inside_any(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:

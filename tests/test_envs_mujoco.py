@@ -485,3 +485,21 @@ def test_a_run_chooses_the_pusher_s_oracle_and_stored_runs_keep_the_straight_lin
     assert RunConfig.from_dict(stored).oracle == "straight"
     stored["env"] = "four_rooms"
     assert RunConfig.from_dict(stored).oracle == ""
+
+
+@pytest.mark.parametrize("name", ["pusher", "locobot"])
+def test_the_oracle_of_one_state_equals_the_batched_one(envs, name):
+    """An env step asks the oracle for one state (``GeodesicDistance``'s plain-Python
+    path, the goal's legs kept while the goal stays): the same numbers as the batched
+    arrays, for a goal held and for goals that change every call, states off the arena
+    included."""
+    env = envs[name]
+    rng = np.random.default_rng(7)
+    low, high = np.asarray(env.spec_.low), np.asarray(env.spec_.high)
+    states = rng.uniform(low - 0.05, high + 0.05, size=(600, len(low)))
+    goals = rng.uniform(low, high, size=(600, len(low)))
+    goals[:300] = np.asarray(env.forward_goal)
+    batched = env.oracle_distance(states, goals)
+    one = np.array([float(env.oracle_distance(s, g)) for s, g in zip(states, goals)])
+    np.testing.assert_allclose(one, batched, rtol=0, atol=1e-12)
+    assert np.ptp(batched) > 0.5  # the pairs span near and far, in sight and round obstacles
