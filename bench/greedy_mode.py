@@ -78,7 +78,7 @@ def stability(rates: list[float], first: float = 0.9, floor: float = 0.8) -> dic
     return {"reached": True, "first_index": hit, "min_after": min(after), "ok": min(after) >= floor}
 
 
-def classify_greedy_failures(env_name: str, policy, episodes: int, rng: np.random.Generator,
+def classify_failures(env_name: str, policy, episodes: int, rng: np.random.Generator,
                              temperature: float = 0.0, cell_side: float = 0.05) -> dict:
     """Rollouts from rho_0 (greedy by default) with their trajectories; failures sorted by
     how they end, and counted by the cell (of side ``cell_side``) their goal dimensions end in."""
@@ -212,14 +212,14 @@ def main(argv: list[str] | None = None) -> int:
                 row["centre_sampled"], row["centre_greedy"] = c[0] / args.episodes, c[1] / args.episodes
                 line += f" {c[0] / args.episodes:.2f} / {c[1] / args.episodes:.2f} |"
             if args.diagnose:
-                d = classify_greedy_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed))
+                d = classify_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed))
                 k = d["kinds"]
                 row["diagnosis"] = d
                 acts = ", ".join(f"{a}: {n}" for a, n in sorted(d["stuck_actions"].items(), key=lambda kv: -kv[1]))
                 cells = ", ".join(f"{c}: {n}" for c, n in d["stuck_cells"].items())
                 line += f" {k['stuck']} / {k['cycle']} / {k['wander']} | {acts} | {cells} |"
             if args.endings:
-                d = classify_greedy_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed),
+                d = classify_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed),
                                              temperature=args.temperature, cell_side=args.cell)
                 row["sampled_endings"] = d["endings"]
                 line += " " + (", ".join(f"{c}: {n}" for c, n in d["endings"].items()) or "-") + " |"
