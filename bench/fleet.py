@@ -1,8 +1,8 @@
 """Benchmark: one learner, many collectors, on Dask through Prefect.
 
     .venv/bin/python bench/fleet.py throughput [--tasks 8] [--steps-per-task 4000] [--repeats 3]
-    .venv/bin/python bench/fleet.py end-to-end [--steps 30000] [--seed 0]
-    .venv/bin/python bench/fleet.py overlap [--steps 30000] [--seed 0]
+    .venv/bin/python bench/fleet.py end-to-end [--steps 30000] [--seed 0] [--variants 0 3 4]
+    .venv/bin/python bench/fleet.py overlap [--steps 30000] [--seed 0] [--variants ...]
 
 ``throughput``: the collect stage alone. A short GEAR run on Four Rooms provides real
 checkpoints (policy, proximity, density after 5 rounds); then ``--tasks`` collect tasks
@@ -15,7 +15,9 @@ Median of ``--repeats`` trials.
 
 ``end-to-end``: `gear run` on Four Rooms with 1 collector (threads), 1 collector (Dask)
 and 2 collectors (Dask, 2 workers) at the same total env-step budget, evaluated every
-2,000 env steps. Reports the wall time to the first checkpoint at >= 0.9 success from
+2,000 env steps: 2 collectors of 1,000 steps a round (half the rounds, so half the policy
+updates per env step), and 2 collectors of 500 steps a round (the 1-collector run's rounds
+and updates, the collection shared), with and without ``collect_ahead``. Reports the wall time to the first checkpoint at >= 0.9 success from
 rho_0, the wall time at the end, and the learner's share of the wall time (the training
 tasks' critical path over the round wall time, summed over rounds).
 
@@ -141,7 +143,13 @@ def gear_run(folder: Path, steps: int, seed: int, args: list[str]) -> dict:
             "learner_share": learner / sum(rounds.values())}
 
 
-def compare_runs(variants: list[tuple[str, list[str]]], steps: int, seed: int) -> list[dict]:
+def compare_runs(variants: list[tuple[str, list[str]]], steps: int, seed: int, only: list[int] | None = None) -> list[dict]:
+    if only:
+        bad = [i for i in only if not 0 <= i < len(variants)]
+        if bad:
+            raise SystemExit(f"--variants {bad}: there are {len(variants)} variants, 0 to {len(variants) - 1}: "
+                             + "; ".join(f"{i} {name}" for i, (name, _) in enumerate(variants)))
+        variants = [variants[i] for i in only]
     rows = []
     for name, extra in variants:
         folder = Path(tempfile.mkdtemp(prefix="gear-fleet-run-"))
@@ -166,7 +174,16 @@ def end_to_end(args) -> list[dict]:
         ("1 collector, Dask (2 workers)", ["--task-runner", "dask", "--dask-workers", "2", "--set", "eval_every_rounds=2"]),
         ("2 collectors, Dask (2 workers)", ["--collectors", "2", "--task-runner", "dask", "--dask-workers", "2",
                                             "--set", "eval_every_rounds=1"]),
-    ], args.steps, args.seed)
+        # the same rounds as one collector (1,000 env steps and 300 policy updates each), the
+        # collection shared: the update-to-data ratio of the 1-collector run kept
+        ("2 collectors of 500 steps a round, Dask (2 workers)", HALF_ROUNDS),
+        ("2 collectors of 500 steps a round, collect_ahead, Dask (2 workers)",
+         [*HALF_ROUNDS, "--set", "collect_ahead=true"]),
+    ], args.steps, args.seed, args.variants)
+
+
+HALF_ROUNDS = ["--collectors", "2", "--task-runner", "dask", "--dask-workers", "2", "--set", "round_steps=500",
+               "--set", "warmup_steps=500", "--set", "eval_every_rounds=2"]
 
 
 def overlap(args) -> list[dict]:
@@ -176,7 +193,7 @@ def overlap(args) -> list[dict]:
         ("Dask (2 workers), collect_ahead off", ["--task-runner", "dask", "--dask-workers", "2", "--set", "eval_every_rounds=2"]),
         ("Dask (2 workers), collect_ahead on", ["--task-runner", "dask", "--dask-workers", "2", "--set", "eval_every_rounds=2",
                                                 "--set", "collect_ahead=true"]),
-    ], args.steps, args.seed)
+    ], args.steps, args.seed, args.variants)
 
 
 def main() -> int:
@@ -194,6 +211,8 @@ def main() -> int:
         p = sub.add_parser(name)
         p.add_argument("--steps", type=int, default=30_000)
         p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--variants", type=int, nargs="+", default=None,
+                       help="run only these variants (their indices in the table's order, from 0)")
     args = parser.parse_args()
     if args.part == "throughput":
         from prefect.testing.utilities import prefect_test_harness
@@ -203,7 +222,8 @@ def main() -> int:
     else:
         rows = {"end-to-end": end_to_end, "overlap": overlap}[args.part](args)
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"{args.part}.json").write_text(json.dumps(rows, indent=2))
+    name = args.part + ("-v" + "-".join(map(str, args.variants)) if getattr(args, "variants", None) else "")
+    (OUT / f"{name}.json").write_text(json.dumps(rows, indent=2))
     return 0
 
 
