@@ -168,22 +168,23 @@ def compare_runs(variants: list[tuple[str, list[str]]], steps: int, seed: int, o
     return rows
 
 
+# two collectors sharing the 1-collector run's rounds (1,000 env steps and 300 policy updates
+# each): the same update-to-data ratio
+HALF_ROUNDS = ["--collectors", "2", "--task-runner", "dask", "--dask-workers", "2", "--set", "round_steps=500",
+               "--set", "warmup_steps=500", "--set", "eval_every_rounds=2"]
+
+
 def end_to_end(args) -> list[dict]:
     return compare_runs([
         ("1 collector, threads", ["--set", "eval_every_rounds=2"]),
         ("1 collector, Dask (2 workers)", ["--task-runner", "dask", "--dask-workers", "2", "--set", "eval_every_rounds=2"]),
         ("2 collectors, Dask (2 workers)", ["--collectors", "2", "--task-runner", "dask", "--dask-workers", "2",
                                             "--set", "eval_every_rounds=1"]),
-        # the same rounds as one collector (1,000 env steps and 300 policy updates each), the
-        # collection shared: the update-to-data ratio of the 1-collector run kept
         ("2 collectors of 500 steps a round, Dask (2 workers)", HALF_ROUNDS),
         ("2 collectors of 500 steps a round, collect_ahead, Dask (2 workers)",
          [*HALF_ROUNDS, "--set", "collect_ahead=true"]),
     ], args.steps, args.seed, args.variants)
 
-
-HALF_ROUNDS = ["--collectors", "2", "--task-runner", "dask", "--dask-workers", "2", "--set", "round_steps=500",
-               "--set", "warmup_steps=500", "--set", "eval_every_rounds=2"]
 
 
 def overlap(args) -> list[dict]:

@@ -79,7 +79,7 @@ def stability(rates: list[float], first: float = 0.9, floor: float = 0.8) -> dic
 
 
 def classify_failures(env_name: str, policy, episodes: int, rng: np.random.Generator,
-                             temperature: float = 0.0, cell_side: float = 0.05) -> dict:
+                      temperature: float = 0.0, cell_side: float = 0.05) -> dict:
     """Rollouts from rho_0 (greedy by default) with their trajectories; failures sorted by
     how they end, and counted by the cell (of side ``cell_side``) their goal dimensions end in."""
     envs = [make_env(env_name) for _ in range(episodes)]
@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                 line += f" {k['stuck']} / {k['cycle']} / {k['wander']} | {acts} | {cells} |"
             if args.endings:
                 d = classify_failures(env_name, policy, args.episodes, np.random.default_rng(args.seed),
-                                             temperature=args.temperature, cell_side=args.cell)
+                                      temperature=args.temperature, cell_side=args.cell)
                 row["sampled_endings"] = d["endings"]
                 line += " " + (", ".join(f"{c}: {n}" for c, n in d["endings"].items()) or "-") + " |"
             print(line, flush=True)
