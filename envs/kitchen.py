@@ -339,6 +339,14 @@ class KitchenEnv(GoalEnv):
     def oracle_distance(self, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
         return kitchen_oracle(states, goals)
 
+    # ---- teleoperation ------------------------------------------------------------------
+    has_teleop = True
+
+    def teleop_actions(self, direction: int):
+        from envs.kitchen_teleop import teleop_actions
+
+        return teleop_actions(self, direction, max_steps=self.spec_.eval_horizon)
+
     # ---- rendering ----------------------------------------------------------------------
     def _ensure_render_model(self) -> None:
         if self._render_model is None:

@@ -362,10 +362,37 @@ def test_pusher_teleop_takes_the_puck_around_both_walls_and_back(envs):
         assert env.is_success(env.state, goal), (k, env.state)
 
 
+def test_kitchen_teleop_opens_the_door_along_its_arc_and_shuts_it(envs):
+    """The Kitchen operator (warm-start demos) hooks the handle and follows it round
+    (a straight pull slips off at about -0.28 rad): from each of 5 rho_0 samples to the
+    task goal, within 0.03 rad of its angle, then reset-free back, forth, back, forth and back."""
+    from envs.kitchen import START_EE
+
+    env = envs["kitchen"]
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        env.reset(options={"state": env.sample_rho0(rng), "goal": env.forward_goal})
+        n = sum(1 for a in env.teleop_actions(0) if env.step(a) is not None)
+        assert env.is_success(env.state, env.forward_goal) and abs(env.state[3] - env.forward_goal[3]) < 0.03
+        assert 30 <= n <= 50, n  # ~20 moves to the slot, ~20 along the arc
+    for k in range(5):
+        direction = 1 - k % 2
+        goal = env.backward_goal if direction == 1 else env.forward_goal
+        for a in env.teleop_actions(direction):
+            env.step(a)
+        assert env.is_success(env.state, goal), (k, env.state)
+    assert np.abs(env.state[:3] - START_EE).max() < 0.0125 + 0.005
+    # an open door with the fingertip off the handle: the operator hands over at once
+    env.reset(options={"state": np.array([0.3, 0.3, 1.9, -0.5]), "goal": env.forward_goal})
+    assert list(env.teleop_actions(0)) == [] and list(env.teleop_actions(1)) == []
+    with pytest.raises(ValueError, match="direction must be 0 .* got 2"):
+        next(iter(env.teleop_actions(2)))
+
+
 def test_envs_without_a_teleop_script_say_so(envs):
     from envs import has_teleop, teleop_envs
 
-    assert teleop_envs() == ["pusher"] and not has_teleop("locobot") and not has_teleop("mars")
+    assert teleop_envs() == ["kitchen", "pusher"] and not has_teleop("locobot") and not has_teleop("mars")
     with pytest.raises(NotImplementedError, match="env 'locobot' has no teleoperation script"):
         next(iter(envs["locobot"].teleop_actions(0)))
 

@@ -262,7 +262,7 @@ def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, c
     assert cli_main(["run", "--set", "exploration.episode_length=-3", "--data-dir", str(tmp_path)]) == 2
     assert "ExplorationConfig.episode_length must be >= 0 (0: the env's), got -3" in capsys.readouterr().err
     assert cli_main(["run", "--set", "demos=4", "--data-dir", str(tmp_path)]) == 2
-    assert ("demos=4: env 'four_rooms' has no teleoperation script; envs that take demos: pusher"
+    assert ("demos=4: env 'four_rooms' has no teleoperation script; envs that take demos: kitchen, pusher"
             in capsys.readouterr().err)
     assert cli_main(["run", "--env", "pusher", "--set", "demos=-1", "--data-dir", str(tmp_path)]) == 2
     assert "demos (teleoperated warm-start trajectories) must be an integer >= 0, got -1" in capsys.readouterr().err
