@@ -95,7 +95,7 @@ GYMNASIUM_IDS: dict[str, tuple[str, str, int]] = {
     "four_rooms": ("gear/FourRooms-v1", "envs.four_rooms:FourRoomsEnv", 100),
     "locobot": ("gear/LoCoBot-v0", "envs.locobot:LocobotEnv", 40),
     "pusher": ("gear/BlockPusher-v0", "envs.pusher:PusherEnv", 75),
-    "kitchen": ("gear/Kitchen-v0", "envs.kitchen:KitchenEnv", 100),
+    "kitchen": ("gear/Kitchen-v1", "envs.kitchen:KitchenEnv", 100),
 }
 
 
@@ -114,6 +114,10 @@ def _register_gymnasium_ids() -> None:
     if "gear/FourRooms-v0" not in gymnasium.registry:
         gymnasium.register(id="gear/FourRooms-v0", entry_point="envs.four_rooms:FourRoomsEnv",
                            max_episode_steps=100, kwargs={"edge_gaps": True})
+    # v0: Kitchen without the door stop (the asset's range: the door could swing out of reach)
+    if "gear/Kitchen-v1" in gymnasium.registry and "gear/Kitchen-v0" not in gymnasium.registry:
+        gymnasium.register(id="gear/Kitchen-v0", entry_point="envs.kitchen:KitchenEnv",
+                           max_episode_steps=100, kwargs={"door_stop": False})
 
 
 _register_gymnasium_ids()

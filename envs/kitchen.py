@@ -19,8 +19,8 @@ Two models are compiled from that spec:
   (The rendered fingers may overlap the handle while hooking it: the physics finger
   is the small capsule.)
 
-State (float64, 4): ``(ee x, ee y, ee z, microwave joint angle)``; the angle lies in the
-asset's range [-2.094, 0] (0 closed, negative open). The end-effector stays in a box in
+State (float64, 4): ``(ee x, ee y, ee z, microwave joint angle)``; the angle lies in
+[-1.1, 0] (0 closed, negative open). The end-effector stays in a box in
 front of the microwave whose far side (y = 0.639) is the slot between the closed
 door's handle and the door, so the fingertip can hook the handle but never enters the
 microwave's (static) cabinet.
@@ -30,6 +30,18 @@ carried linearly over 25 physics sub-steps (dt 2 ms). The door moves only throug
 contact (its joint has the asset's damping and friction loss); motion is quasi-static:
 joint velocity is zeroed after each action and the solver's warm start is off, so a
 step is a function of (state, action) alone and ``_set_state`` is exact.
+
+The door stop (``gear/Kitchen-v1``): the asset lets the door swing to -2.094 rad, but past
+about -1.1 rad no fingertip move anywhere in the box turns it back (the handle's hook
+leaves the box, and the door's front face can only be pushed from outside it; every
+lattice position and move checked at -1.15, -1.25 and -1.35 rad: none closes it by any
+amount; at -0.9 to -1.1 pushes at the box's -x side close it by 0.015-0.02 rad a step).
+A reset-free run that swung the door that far was stuck for good: in one the door went to
+-1.25 rad at ~11k steps and every later stored step had it past -0.7 with the fingertip
+0.4-0.7 m from the handle (bench/RESULTS.md, "Kitchen"). So the joint's range is
+``DOOR_RANGE`` = [-1.1, 0], a stop as on a real microwave's hinge, and every state can be
+undone from inside the box. ``door_stop=False`` (``gear/Kitchen-v0``) is the asset's range,
+kept to reproduce data stored before.
 
 Task: open the door to -0.75 rad (forward goal; the end-effector at the hook point of
 the handle at that angle) and close it again (backward goal: the start pose, door 0).
@@ -49,6 +61,7 @@ rho_0: the start pose plus uniform noise of +-0.005 m per axis, door closed.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.util
 from pathlib import Path
@@ -65,7 +78,9 @@ STEP = 0.025
 FRAME_SKIP = 25
 FINGER_RADIUS = 0.01
 FINGER_HALF_LENGTH = 0.02
-JOINT_RANGE = (-2.094, 0.0)
+ASSET_RANGE = (-2.094, 0.0)  # the asset's microwave joint range (gear/Kitchen-v0)
+DOOR_RANGE = (-1.1, 0.0)  # with the door stop (gear/Kitchen-v1, the default): see the module text
+JOINT_RANGE = DOOR_RANGE
 OPEN_ANGLE = -0.75
 JOINT_TOLERANCE = 0.1
 BONUS = 1.0
@@ -116,6 +131,7 @@ KITCHEN_SPEC = EnvSpec(
     direction_meanings=(f"open the microwave door to {OPEN_ANGLE:g} rad (the fingertip at the handle's hook point)",
                         "close the door (0 rad) and bring the fingertip back to its start pose"),
 )
+KITCHEN_V0_SPEC = dataclasses.replace(KITCHEN_SPEC, state_low=(*EE_LOW, ASSET_RANGE[0]))
 
 
 def kitchen_oracle(states: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -168,9 +184,11 @@ def _prune_unused_assets(spec: mujoco.MjSpec) -> None:
             spec.delete(tex)
 
 
-def build_spec(with_arm: bool) -> mujoco.MjSpec:
-    """The microwave scene; with the Franka for rendering, without it for physics."""
+def build_spec(with_arm: bool, door_range: tuple[float, float] = DOOR_RANGE) -> mujoco.MjSpec:
+    """The microwave scene; with the Franka for rendering, without it for physics.
+    ``door_range``: the microwave joint's range (the door stop)."""
     spec = mujoco.MjSpec.from_file(str(kitchen_assets_dir() / "kitchen_env_model.xml"))
+    spec.joint("microwave").range = list(door_range)
     for name in ("kettle", "counters1", "oven", "backwall", "slidecabinet", "hingecabinet"):
         spec.delete(spec.body(name))
     for key in list(spec.keys):
@@ -272,19 +290,24 @@ class FrankaPoser:
         return err_pos
 
 
-@functools.lru_cache(maxsize=2)
-def compiled_model(with_arm: bool) -> mujoco.MjModel:
+@functools.lru_cache(maxsize=4)
+def compiled_model(with_arm: bool, door_range: tuple[float, float] = DOOR_RANGE) -> mujoco.MjModel:
     """The compiled scene, once per process (loading the meshes takes most of a second).
     Envs share it read-only; each has its own ``MjData``."""
-    return build_spec(with_arm).compile()
+    return build_spec(with_arm, door_range).compile()
 
 
 class KitchenEnv(GoalEnv):
     spec_ = KITCHEN_SPEC
 
-    def __init__(self, render_mode: str | None = "rgb_array") -> None:
+    def __init__(self, render_mode: str | None = "rgb_array", door_stop: bool = True) -> None:
+        """``door_stop=False``: the asset's door range, without the stop at -1.1 rad
+        (``gear/Kitchen-v0``; kept so that data stored then can be reproduced)."""
+        if not door_stop:
+            self.spec_ = KITCHEN_V0_SPEC
         super().__init__(render_mode=render_mode)
-        self.model = compiled_model(with_arm=False)
+        self.door_range = DOOR_RANGE if door_stop else ASSET_RANGE
+        self.model = compiled_model(with_arm=False, door_range=self.door_range)
         self.data = mujoco.MjData(self.model)
         self._tip = self.model.body("fingertip").mocapid[0]
         self._door_q = self.model.joint("microwave").qposadr[0]
@@ -307,7 +330,7 @@ class KitchenEnv(GoalEnv):
             raise ValueError(f"Kitchen state must have shape (4,) (ee x, y, z, door angle), got {state.shape}")
         self.data.qpos[:] = 0.0
         self.data.qvel[:] = 0.0
-        self.data.qpos[self._door_q] = np.clip(state[3], *JOINT_RANGE)
+        self.data.qpos[self._door_q] = np.clip(state[3], *self.door_range)
         self.data.mocap_pos[self._tip] = np.clip(state[:3], EE_LOW, EE_HIGH)
         mujoco.mj_forward(self.model, self.data)
 
@@ -325,7 +348,7 @@ class KitchenEnv(GoalEnv):
             mujoco.mj_step(m, d)
         d.mocap_pos[self._tip] = target
         d.qvel[:] = 0.0
-        d.qpos[self._door_q] = np.clip(d.qpos[self._door_q], *JOINT_RANGE)
+        d.qpos[self._door_q] = np.clip(d.qpos[self._door_q], *self.door_range)
         mujoco.mj_forward(m, d)
 
     def sample_rho0(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
@@ -350,7 +373,7 @@ class KitchenEnv(GoalEnv):
     # ---- rendering ----------------------------------------------------------------------
     def _ensure_render_model(self) -> None:
         if self._render_model is None:
-            self._render_model = compiled_model(with_arm=True)
+            self._render_model = compiled_model(with_arm=True, door_range=self.door_range)
             self._render_data = mujoco.MjData(self._render_model)
             self._poser = FrankaPoser(self._render_model, self._render_data)
             self._renderer = SceneRenderer(self._render_model)
@@ -361,7 +384,7 @@ class KitchenEnv(GoalEnv):
         self._ensure_render_model()
         m, d = self._render_model, self._render_data
         state = np.asarray(state, dtype=np.float64)
-        d.qpos[m.joint("microwave").qposadr[0]] = np.clip(state[3], *JOINT_RANGE)
+        d.qpos[m.joint("microwave").qposadr[0]] = np.clip(state[3], *self.door_range)
         d.mocap_pos[m.body("fingertip").mocapid[0]] = state[:3]
         ghost_tip = m.body("ghost_tip").mocapid[0]
         ghost_door = m.body("ghost_door").mocapid[0]

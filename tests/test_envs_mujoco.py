@@ -1,5 +1,6 @@
 """The MuJoCo benchmarks: API conformance, exact state handling, physics and oracles."""
 
+import itertools
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from envs import available_envs, make_env
+from envs import available_envs, env_spec, make_env
 from envs.kitchen import EE_HIGH, JOINT_RANGE, START_EE, KitchenEnv, hook_point, kitchen_oracle
 from envs.locobot import FORWARD, NOOP, ROTATE_CCW, ROTATE_CW, ROBOT_RADIUS, LocobotEnv, wrap_theta
 from envs.occupancy import OccupancyGrid, distance_field, inflate_boxes, segments_hit_boxes
@@ -436,7 +437,7 @@ def test_kitchen_pushing_the_door_closes_it(envs):
 
 def test_kitchen_joint_stays_in_range_over_random_actions(envs):
     env = envs["kitchen"]
-    for door, seed in ((0.0, 0), (-1.0, 0), (-2.05, 1)):
+    for door, seed in ((0.0, 0), (-1.0, 0), (-1.1, 1)):
         env.reset(options={"state": np.array([0.1, EE_HIGH[1], 1.75, door])})
         rng = np.random.default_rng(seed)
         angles = []
@@ -445,8 +446,42 @@ def test_kitchen_joint_stays_in_range_over_random_actions(envs):
             angles.append(env.state[3])
             assert JOINT_RANGE[0] <= env.state[3] <= JOINT_RANGE[1]
             assert env.observation_space["observation"].contains(env.state)
-        if door > -2.0:
+        if door > -1.05:
             assert np.ptp(angles) > 0.05  # the random walk did push the door around
+
+
+def test_kitchen_door_stop_keeps_every_state_undoable(envs):
+    """v1's door stops at -1.1 rad, where a push at the box's -x side still turns it
+    back; without the stop (v0) the door swings past, to where nothing in the box can."""
+    import gymnasium
+
+    env = envs["kitchen"]
+    assert JOINT_RANGE == (-1.1, 0.0) and env.spec_.state_low[3] == -1.1
+    env.reset(options={"state": np.array([-0.25, 0.288, 1.7, -1.1])})
+    env.step(1)  # +x on the door's front face near its free edge
+    assert env.state[3] > -1.1 + 0.01
+    # inside the door's swing a -x push opens it further (a random step seen in a v0 run)
+    inside = np.array([-0.225, 0.464, 1.75, -1.092])
+    env.reset(options={"state": inside})
+    env.step(2)
+    assert env.state[3] == pytest.approx(-1.1, abs=1e-6)
+    with pytest.warns(DeprecationWarning, match="Kitchen-v0 is out of date"):
+        old = gymnasium.make("gear/Kitchen-v0").unwrapped
+    assert old.door_range == (-2.094, 0.0) and old.spec_.state_low[3] == -2.094
+    assert env_spec("kitchen").state_low[3] == -1.1  # v0's spec is its own instance's
+    old.reset(options={"state": inside})
+    old.step(2)
+    assert old.state[3] < -1.13
+    tried = 0
+    for x, y in itertools.product((-0.25, -0.2375, -0.225), np.arange(0.25, 0.45, 0.0125)):
+        for z in (1.7, 1.75, 1.8):  # at -1.25 (a v0 run got there) no such push closes it
+            old.reset(options={"state": np.array([x, y, z, -1.25])})
+            if old.data.ncon:  # a set state inside the door's geometry: no move reaches it
+                continue
+            tried += 1
+            old.step(1)
+            assert old.state[3] <= -1.25 + 1e-9, y
+    assert tried >= 10, tried
 
 
 def test_kitchen_oracle_in_closed_form():
