@@ -1,7 +1,8 @@
 """What a Kitchen run's data shows (issue 10): per block of env steps, how far the
 microwave door was opened in collection and in evaluation, the share of random steps,
 the share of commanded sub-goals reached, the fingertip's distance to the handle's hook
-point, and the success from rho_0 the evaluations logged.
+point, and the success from rho_0 the evaluations logged (the sampled policy, as reported,
+and the greedy one beside it), then the evaluations as one line.
 
     .venv/bin/python bench/kitchen_data.py results/kitchen --run kitchen-gear-s0 --block 10000
 
@@ -64,6 +65,7 @@ def block_table(steps: pd.DataFrame, evals: pd.DataFrame, collects: list[dict], 
     reached = np.array([c["stats"]["subgoals_reached"] for c in collects], dtype=float)
     chosen = np.array([c["stats"]["subgoal_choices"] for c in collects], dtype=float)
     success = {int(r["metrics"]["env_steps"]): r["metrics"].get("eval_success_rate") for r in rounds}
+    greedy = {int(r["metrics"]["env_steps"]): r["metrics"].get("eval_greedy_success_rate") for r in rounds}
     angle = steps["obs_3"].to_numpy()
     hook = hook_point(angle)
     tip = steps[["obs_0", "obs_1", "obs_2"]].to_numpy()
@@ -91,8 +93,22 @@ def block_table(steps: pd.DataFrame, evals: pd.DataFrame, collects: list[dict], 
         row["eval min door angle"] = float(ev["obs_3"].min()) if len(ev) else np.nan
         evals_in = [v for k, v in sorted(success.items()) if lo < k <= hi and v is not None]
         row["eval success (last)"] = evals_in[-1] if evals_in else np.nan
+        greedy_in = [v for k, v in sorted(greedy.items()) if lo < k <= hi and v is not None]
+        row["greedy (last)"] = greedy_in[-1] if greedy_in else np.nan
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def curve(rounds: list[dict]) -> str:
+    """The run's evaluations as one line: env steps, sampled / greedy success from rho_0."""
+    points = []
+    for r in rounds:
+        m = r["metrics"]
+        if m.get("eval_success_rate") is not None:
+            greedy = m.get("eval_greedy_success_rate")
+            points.append(f"{int(m['env_steps']) // 1000}k {m['eval_success_rate']:.2f}"
+                          + (f"/{greedy:.2f}" if greedy is not None else ""))
+    return "success from rho_0 (sampled/greedy): " + (", ".join(points) or "none yet")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                             _records(run_dir, "collect"), _records(run_dir, "round"), args.block)
         print(f"\n### {run_id}\n")
         print(markdown(table))
+        print("\n" + curve(_records(run_dir, "round")))
     return 0
 
 
