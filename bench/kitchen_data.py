@@ -129,11 +129,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for run_id in run_ids:
         run_dir = Path(args.data_dir) / "runs" / run_id
+        rounds = _records(run_dir, "round")
         table = block_table(traj[traj["run_id"] == run_id].copy(), ev[ev["run_id"] == run_id],
-                            _records(run_dir, "collect"), _records(run_dir, "round"), args.block)
+                            _records(run_dir, "collect"), rounds, args.block)
         print(f"\n### {run_id}\n")
         print(markdown(table))
-        print("\n" + curve(_records(run_dir, "round")))
+        print("\n" + curve(rounds))
     return 0
 
 

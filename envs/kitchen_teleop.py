@@ -11,10 +11,10 @@ Opening (``direction`` 0), from a closed door (within ``CLOSED`` of 0 rad):
   right to ``APPROACH_X`` (clear of the door), forward to the slot's plane, down to the
   handle's height, then left into the slot;
 * *pull along the arc* until the door is within ``ANGLE_MARGIN`` of the goal's angle
-  (not merely inside the success tolerance): a pull straight back (-y) opens the door only to about -0.28 rad,
-  where the handle, swinging left, slips off the fingertip. So the operator follows it:
-  a step left (-x) whenever the fingertip lies more than half a step right of the
-  hook (``kitchen.hook_point`` at the current angle), else a pull (-y).
+  (not merely inside the success tolerance): a pull straight back (-y) opens the door
+  only to about -0.28 rad, where the handle, swinging left, slips off the fingertip. So
+  the operator follows it: a step left (-x) whenever the fingertip lies more than half a
+  step right of the hook (``kitchen.hook_point`` at the current angle), else a pull (-y).
 
 Closing (1), from the hooked handle: the mirror image (+x when the fingertip lies half
 a step left of the hook, else a push +y), until the door stops turning (the box's far
@@ -32,24 +32,25 @@ from typing import Iterator
 
 import numpy as np
 
-from envs.kitchen import EE_HIGH, START_EE, STEP, KitchenEnv, hook_point
+from envs.kitchen import ACTION_NAMES, EE_HIGH, START_EE, STEP, KitchenEnv, hook_point
 
 CLOSED = 0.06  # rad: a door this near 0 counts as shut (closing leaves it ~0.05 open)
 ENGAGED = 0.05  # m: the fingertip this near the hook point holds the handle (pulling, it sits ~0.025 in front)
 CLEAR_Y = 0.5  # y in front of the closed door's handle, free to move in x and z
 APPROACH_X = START_EE[0]  # right of the door's free edge
 APPROACH_Z = START_EE[2]  # above the handle
-HANDLE_Z = float(hook_point(np.array(0.0))[2])
+HANDLE_Z = float(hook_point(0.0)[2])
 SLOT_Y = float(EE_HIGH[1])  # the slot's plane at the closed door (the box's far side)
 HALF = STEP / 2
 ANGLE_MARGIN = 0.02  # rad: opening stops this near the goal's angle (not at the edge of success)
 
-# action ids (envs.kitchen.ACTION_NAMES)
-PLUS, MINUS = {0: 1, 1: 3, 2: 5}, {0: 2, 1: 4, 2: 6}
+# the action moving the fingertip along each axis (0: x, 1: y, 2: z), either way
+PLUS = {axis: ACTION_NAMES.index(f"+{c}") for axis, c in enumerate("xyz")}
+MINUS = {axis: ACTION_NAMES.index(f"-{c}") for axis, c in enumerate("xyz")}
 
 
 def _engaged(s: np.ndarray) -> bool:
-    return bool(np.linalg.norm(s[:3] - hook_point(np.array(s[3]))) < ENGAGED)
+    return bool(np.linalg.norm(s[:3] - hook_point(s[3])) < ENGAGED)
 
 
 def _toward(env: KitchenEnv, axis: int, target: float, budget: list[int]) -> Iterator[int]:
@@ -64,12 +65,13 @@ def _toward(env: KitchenEnv, axis: int, target: float, budget: list[int]) -> Ite
             return
 
 
-def _follow_arc(env: KitchenEnv, opening: bool, goal: np.ndarray, budget: list[int]) -> Iterator[int]:
+def _follow_arc(env: KitchenEnv, opening: bool, budget: list[int]) -> Iterator[int]:
     """Keeps the fingertip in the hook while turning the door (see the module text)."""
+    open_to = env.forward_goal[3] + ANGLE_MARGIN
     last_angle, still = env.state[3], 0
-    while budget[0] > 0 and not (opening and env.state[3] <= goal[3] + ANGLE_MARGIN):
+    while budget[0] > 0 and not (opening and env.state[3] <= open_to):
         s = env.state
-        dx = s[0] - hook_point(np.array(s[3]))[0]
+        dx = s[0] - hook_point(s[3])[0]
         if opening:
             yield MINUS[0] if dx > HALF else MINUS[1]
         else:
@@ -89,7 +91,6 @@ def teleop_actions(env: KitchenEnv, direction: int, max_steps: int = 300) -> Ite
     if direction not in (0, 1):
         raise ValueError(f"direction must be 0 (open the door) or 1 (close it, back to the start pose), got {direction!r}")
     budget = [int(max_steps)]
-    goal = env.forward_goal if direction == 0 else env.backward_goal
     s = env.state
     if direction == 0:
         if not _engaged(s):
@@ -98,17 +99,17 @@ def teleop_actions(env: KitchenEnv, direction: int, max_steps: int = 300) -> Ite
             if s[1] > CLEAR_Y and s[0] < APPROACH_X - HALF:
                 yield from _toward(env, 1, CLEAR_Y, budget)
             for axis, target in ((2, APPROACH_Z), (0, APPROACH_X), (1, SLOT_Y), (2, HANDLE_Z),
-                                 (0, float(hook_point(np.array(env.state[3]))[0]))):
+                                 (0, float(hook_point(env.state[3])[0]))):
                 yield from _toward(env, axis, target, budget)
             if not _engaged(env.state):
                 return
-        yield from _follow_arc(env, True, goal, budget)
+        yield from _follow_arc(env, True, budget)
         return
     if abs(s[3]) > CLOSED:
         if not _engaged(s):
             return
-        yield from _follow_arc(env, False, goal, budget)
+        yield from _follow_arc(env, False, budget)
     for axis, target in ((0, APPROACH_X), (2, APPROACH_Z), (1, float(START_EE[1])), (0, float(START_EE[0]))):
-        if env.is_success(env.state, goal):
+        if env.is_success(env.state, env.backward_goal):
             return
         yield from _toward(env, axis, target, budget)

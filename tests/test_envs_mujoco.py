@@ -367,8 +367,6 @@ def test_kitchen_teleop_opens_the_door_along_its_arc_and_shuts_it(envs):
     """The Kitchen operator (warm-start demos) hooks the handle and follows it round
     (a straight pull slips off at about -0.28 rad): from each of 5 rho_0 samples to the
     task goal, within 0.03 rad of its angle, then reset-free back, forth, back, forth and back."""
-    from envs.kitchen import START_EE
-
     env = envs["kitchen"]
     rng = np.random.default_rng(5)
     for _ in range(5):
