@@ -147,8 +147,12 @@ def report(path: Path, env: str) -> tuple[Path, Path]:
         raise SystemExit(f"no finished ablation runs kept in {path}; run the grid first")
     md = path.with_suffix(".md")
     md.write_text(f"# Ablations on {env} (`bench/ablations.py --report`)\n\n" + report_markdown(data))
-    curves = {factor: {value: {e["seed"]: curve(e) for e in data["runs"].values() if e["variant"] == name}
-                       for name, value, _ in rows}
+    # the defaults' line is labelled alike (so coloured alike) in every panel; the panel's
+    # title says which value the default is
+    curves = {f"{factor} (default {next(v for n, v, _ in rows if n == 'default').replace(' (default)', '')})":
+              {("default" if name == "default" else value):
+               {e["seed"]: curve(e) for e in data["runs"].values() if e["variant"] == name}
+               for name, value, _ in rows}
               for factor, rows in FACTORS.items()}
     curves = {f: {v: seeds for v, seeds in values.items() if seeds} for f, values in curves.items()}
     png = success_curve_figure({f: v for f, v in curves.items() if v}, path.with_suffix(".png"))
