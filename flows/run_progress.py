@@ -178,6 +178,11 @@ class EarlyServer:
             probe.bind(("127.0.0.1", 0))
             port = probe.getsockname()[1]
         package = Path(importlib.util.find_spec("prefect").origin).parent
+        # Several ``gear`` processes starting at once on one Prefect home (a sweep's jobs, a
+        # bench running two runs) would each create and migrate the same SQLite database, and
+        # all but one server would die on "table ... already exists". Whoever holds this lock
+        # starts its server alone; the lock is let go once that server answers (``wait``).
+        self._start_lock = _lock_server_start(Path(os.environ.get("PREFECT_HOME") or "~/.prefect").expanduser())
         env = dict(os.environ, PREFECT_UI_ENABLED="0", PREFECT__SERVER_EPHEMERAL="1", PREFECT__SERVER_FINAL="1")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "--app-dir", str(package.parent), "--factory",
@@ -190,11 +195,17 @@ class EarlyServer:
 
     def wait(self, timeout_s: float | None = None) -> None:
         """Until the spawned server answers; raises if it ended or did not answer in time."""
+        if self.process is None:
+            return
+        try:
+            self._wait_until_answered(timeout_s)
+        finally:
+            self._release_start_lock()
+
+    def _wait_until_answered(self, timeout_s: float | None) -> None:
         import os
         import urllib.request
 
-        if self.process is None:
-            return
         limit = timeout_s or float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120"))
         deadline = time.monotonic() + limit
         while time.monotonic() < deadline:
@@ -211,9 +222,15 @@ class EarlyServer:
         raise RuntimeError(f"Prefect's temporary server did not answer within {limit:.0f} s "
                            "(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS)")
 
+    def _release_start_lock(self) -> None:
+        lock, self._start_lock = getattr(self, "_start_lock", None), None
+        if lock is not None:
+            lock.close()  # closing the file lets go of its flock
+
     def stop(self) -> None:
         import os
 
+        self._release_start_lock()
         if self.process is not None and self.process.poll() is None:
             self.process.terminate()
             try:
@@ -222,6 +239,20 @@ class EarlyServer:
                 self.process.kill()
         if self.url and os.environ.get("PREFECT_API_URL") == self.url:
             del os.environ["PREFECT_API_URL"]
+
+
+def _lock_server_start(prefect_home):
+    """An exclusive ``flock`` on ``<prefect home>/gear-server-start.lock``, waited for; the
+    open file is returned (closing it lets go). ``None`` where the home cannot be written."""
+    import fcntl
+
+    try:
+        prefect_home.mkdir(parents=True, exist_ok=True)
+        handle = open(prefect_home / "gear-server-start.lock", "a")
+    except OSError:
+        return None  # a read-only home: Prefect itself will say what is wrong
+    fcntl.flock(handle, fcntl.LOCK_EX)
+    return handle
 
 
 def start_prefect_server_early() -> EarlyServer:
