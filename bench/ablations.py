@@ -108,28 +108,31 @@ def curve(entry: dict, key: str = "success") -> list[tuple[int, float]]:
 
 
 def summary(entry: dict) -> dict:
-    """Steps to 0.9 (sampled), the final rate and the mean over the last third of the checkpoints."""
+    """Steps to 0.9 (sampled), the lowest checkpoint after that one (issue 15's stability
+    reading), the final rate and the mean over the last third of the checkpoints."""
     points = curve(entry)
     first = next((s for s, v in points if v >= THRESHOLD), None)
+    later = [v for s, v in points if first is not None and s > first]
     tail = [v for _, v in points[len(points) - max(1, len(points) // 3):]]
-    return {"first": first, "final": points[-1][1] if points else None,
+    return {"first": first, "lowest_after": min(later) if later else None, "final": points[-1][1] if points else None,
             "tail": sum(tail) / len(tail) if tail else None, "final_steps": points[-1][0] if points else None}
 
 
 def report_markdown(data: dict) -> str:
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-    lines = [f"| factor | value | seeds | env steps to {THRESHOLD} per seed | final per seed | "
-             "mean final | mean over the last third of checkpoints | paper (REFERENCE.md) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [f"| factor | value | seeds | env steps to {THRESHOLD} per seed | lowest after it per seed | "
+             "final per seed | mean final | mean over the last third of checkpoints | paper (REFERENCE.md) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for factor, rows in FACTORS.items():
         for i, (name, value, _) in enumerate(rows):
             entries = sorted((e for e in data["runs"].values() if e["variant"] == name), key=lambda e: e["seed"])
             sums = [summary(e) for e in entries]
             firsts = ", ".join("never" if s["first"] is None else f"{s['first'] / 1000:.0f}k" for s in sums) or "-"
+            lowest = ", ".join(fmt(s["lowest_after"]) for s in sums) or "-"
             finals = ", ".join(fmt(s["final"]) for s in sums) or "-"
             mean = lambda key: (sum(s[key] for s in sums) / len(sums)) if sums else None  # noqa: E731
             seeds = ", ".join(str(e["seed"]) for e in entries) or "not run"
-            lines.append(f"| {factor if i == 0 else ''} | {value} | {seeds} | {firsts} | {finals} | "
+            lines.append(f"| {factor if i == 0 else ''} | {value} | {seeds} | {firsts} | {lowest} | {finals} | "
                          f"{fmt(mean('final'))} | {fmt(mean('tail'))} | {PAPER_TREND[factor] if i == 0 else ''} |")
     lines.append("")
     lines.append("Per run (sampled success at each checkpoint; commit):")

@@ -32,11 +32,11 @@ def test_report_gives_steps_to_threshold_finals_and_tail_means_per_factor_value(
     keep.write_text(json.dumps({"env": "four_rooms", "runs": runs}))
     out = _ablations("--report", "--keep-file", str(keep))
     assert out.returncode == 0, out.stderr
-    # default: s0 first at 2k, s1 never; finals 1.00 and 0.60 (mean 0.80); the last third
-    # of 4 checkpoints is the last one: (1.0 + 0.6) / 2
-    assert "|  | 5 (default) | 0, 1 | 2k, never | 1.00, 0.60 | 0.80 | 0.80 |  |" in out.stdout
-    assert "|  | 20 | 0 | 3k | 0.85 | 0.85 | 0.85 |  |" in out.stdout
-    assert "|  | 10 | not run | - | - | - | - |  |" in out.stdout
+    # default: s0 first at 2k (0.8 the lowest after it), s1 never; finals 1.00 and 0.60
+    # (mean 0.80); the last third of 4 checkpoints is the last one: (1.0 + 0.6) / 2
+    assert "|  | 5 (default) | 0, 1 | 2k, never | 0.80, - | 1.00, 0.60 | 0.80 | 0.80 |  |" in out.stdout
+    assert "|  | 20 | 0 | 3k | 0.85 | 0.85 | 0.85 | 0.85 |  |" in out.stdout
+    assert "|  | 10 | not run | - | - | - | - | - |  |" in out.stdout
     assert "| sub-goal every k steps | 1 | not run |" in out.stdout and "5 and 10 best, 1 and 20 worse" in out.stdout
     assert "- k-20/s0 (abc1234, 2 min): 1k:0.00 2k:0.00 3k:0.95 4k:0.85" in out.stdout
     assert (tmp_path / "four_rooms.md").read_text().endswith(out.stdout.split("figure:")[0].rstrip("\n") + "\n")
