@@ -61,7 +61,8 @@ class EnvSpec:
     state_jitter: the policy's ``state_jitter`` when the config leaves it to the env
         (state units, every dimension; 0: none).
     density_kind: the reachability model of ``gear`` when the config does not set
-        ``density.kind`` (the paper: tabular, autoregressive on Kitchen).
+        ``density.kind`` (the paper: tabular, autoregressive on Kitchen; here also
+        autoregressive on LoCoBot, where it was measured steadier).
     oracles: the synthetic humans (oracle distances) the env can be built with, by the
         name a run's ``oracle`` gives, the default first (empty: one, unnamed).
     """

@@ -77,6 +77,10 @@ LOCOBOT_SPEC = EnvSpec(
     success_threshold=0.25,
     stop_threshold=0.25,
     density_bins=(12, 8, 6),
+    # the paper uses the table here; measured on 3 seeds at 54k (bench/RESULTS.md, "LoCoBot: the
+    # autoregressive density beside the tabular one") the autoregressive density reaches 0.9 on
+    # all of them and stays at or above 0.83, the table on one, which then falls to 0.00
+    density_kind="autoregressive",
     forward_goal=(-2.25, 1.25, 0.5),
     backward_goal=(2.0, -1.0, 0.0),
     action_names=ACTION_NAMES,

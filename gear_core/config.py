@@ -212,7 +212,8 @@ class DensityConfig:
     kind: the reachability model a method with ``from_config`` reachability (``gear``)
         uses: ``tabular`` or ``autoregressive`` (or any registered in gear_core.parts).
         Left unset, a run (``flows.gear_flow.build_config``) takes the env's
-        ``density_kind``: autoregressive on Kitchen (the paper's choice), tabular elsewhere.
+        ``density_kind``: autoregressive on Kitchen (the paper's choice) and LoCoBot (measured
+        steadier there than the table), tabular elsewhere.
     autoregressive: the autoregressive density's own settings (its cells, network and fit)."""
 
     window: int = 20

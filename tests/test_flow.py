@@ -354,13 +354,14 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
     over = _overrides() | {"round_steps": 150, "warmup_steps": 150, "labels_per_round": 20, "eval_episodes": 2,
                            "eval_every_rounds": 1} | ({"demos": 1} if env_name == "pusher" else {}) \
         | ({"density.autoregressive.steps_per_fit": 20, "density.autoregressive.hidden": (32,)}
-           if env_name == "kitchen" else {})
+           if env_name in ("kitchen", "locobot") else {})
     summary = gear_run_flow(env=env_name, steps=300, seed=0, data_dir=str(tmp_path), run_id=f"{env_name}-tiny",
                             overrides=over)
     client = client_for(summary["tracking_uri"])
     run = client.get_run(summary["mlflow_run_id"])
-    # gear's density: the env's choice where the config leaves it (the paper's autoregressive one on Kitchen)
-    assert run.data.params["density.kind"] == ("autoregressive" if env_name == "kitchen" else "tabular")
+    # gear's density: the env's choice where the config leaves it (the autoregressive one on Kitchen
+    # and LoCoBot)
+    assert run.data.params["density.kind"] == ("tabular" if env_name == "pusher" else "autoregressive")
     assert client.get_experiment(run.info.experiment_id).name == f"gear-{env_name}"
     assert [m.step for m in client.get_metric_history(run.info.run_id, "eval_success_rate")] == [150, 300]
     assert "proximity_heldout_accuracy" in run.data.metrics and "fraction_candidates_reachable" in run.data.metrics
