@@ -138,3 +138,18 @@ def test_gear_parts_names_modules_that_register_parts_before_the_cli_reads_its_a
     monkeypatch.setenv("GEAR_PARTS", "lab_parts, no_such_lab_module")
     assert cli_main(["envs"]) == 2
     assert "GEAR_PARTS='lab_parts, no_such_lab_module': cannot import 'no_such_lab_module'" in capsys.readouterr().err
+
+
+def test_a_locobot_run_stored_with_the_table_resumes_with_it_after_the_default_became_autoregressive():
+    from dataclasses import replace
+
+    from flows.gear_flow import resumed_config
+    from gear_core.config import RunConfig
+
+    new = build_config("locobot", "gear", "oracle", 60_000, 0, {})
+    assert new.density.kind == "autoregressive"  # LoCoBot's default since 2026-12-20
+    assert build_config("locobot", "gear", "oracle", 60_000, 0, {"density.kind": "tabular"}).density.kind == "tabular"
+    stored = RunConfig.from_dict(json.loads(json.dumps(
+        replace(new, steps=54_000, density=replace(new.density, kind="tabular")).to_dict())))
+    resumed = resumed_config(stored, new, "lb-s0", overridden=("steps",))
+    assert resumed.density.kind == "tabular" and resumed.steps == 60_000
