@@ -161,6 +161,7 @@ class EarlyServer:
 
         self.process = None
         self.url: str | None = None
+        self._start_lock = None  # held from the spawn until the server answers (``wait``)
         allowed = os.environ.get("PREFECT_SERVER_ALLOW_EPHEMERAL_MODE", "").lower() not in ("0", "false")
         if "prefect" not in sys.modules and allowed and user_api_url() is None:
             self._spawn()
@@ -223,7 +224,7 @@ class EarlyServer:
                            "(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS)")
 
     def _release_start_lock(self) -> None:
-        lock, self._start_lock = getattr(self, "_start_lock", None), None
+        lock, self._start_lock = self._start_lock, None
         if lock is not None:
             lock.close()  # closing the file lets go of its flock
 
