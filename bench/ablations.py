@@ -36,7 +36,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 
-from label_budget import THRESHOLD, run_one  # noqa: E402
+from label_budget import THRESHOLD, run_one, summarise  # noqa: E402
 
 # factor -> [(variant name, value shown, --set overrides)]; "default" is in every factor
 DEFAULT = ("default", [])
@@ -108,14 +108,12 @@ def curve(entry: dict, key: str = "success") -> list[tuple[int, float]]:
 
 
 def summary(entry: dict) -> dict:
-    """Steps to 0.9 (sampled), the lowest checkpoint after that one (issue 15's stability
-    reading), the final rate and the mean over the last third of the checkpoints."""
-    points = curve(entry)
-    first = next((s for s, v in points if v >= THRESHOLD), None)
-    later = [v for s, v in points if first is not None and s > first]
-    tail = [v for _, v in points[len(points) - max(1, len(points) // 3):]]
-    return {"first": first, "lowest_after": min(later) if later else None, "final": points[-1][1] if points else None,
-            "tail": sum(tail) / len(tail) if tail else None, "final_steps": points[-1][0] if points else None}
+    """label_budget's reading of a run (steps to 0.9 sampled, the lowest checkpoint after it,
+    the final rate) plus the mean over the last third of the checkpoints."""
+    sums = summarise({key: dict(curve(entry, key)) for key in ("success", "greedy", "memory", "lo", "hi", "labels")})
+    tail = [v for _, v in sums["curve"][len(sums["curve"]) - max(1, len(sums["curve"]) // 3):]]
+    return {"first": sums["first_steps"], "lowest_after": sums["min_after"], "final": sums["final"],
+            "tail": sum(tail) / len(tail) if tail else None}
 
 
 def report_markdown(data: dict) -> str:

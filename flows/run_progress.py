@@ -105,6 +105,14 @@ class RunProgress:
                 self.bar.update(self.task, completed=steps, status=self._line(steps), eta_end=eta_end)
 
 
+def prefect_home():
+    """Prefect's home folder (``$PREFECT_HOME``, else ``~/.prefect``), read without importing Prefect."""
+    import os
+    from pathlib import Path
+
+    return Path(os.environ.get("PREFECT_HOME") or "~/.prefect").expanduser()
+
+
 def user_api_url() -> str | None:
     """A Prefect API URL the user configured, read without importing Prefect: the
     environment, the active profile (``$PREFECT_PROFILES_PATH`` or
@@ -116,8 +124,7 @@ def user_api_url() -> str | None:
 
     if os.environ.get("PREFECT_API_URL"):
         return os.environ["PREFECT_API_URL"]
-    home = Path(os.environ.get("PREFECT_HOME") or "~/.prefect").expanduser()
-    profiles = Path(os.environ.get("PREFECT_PROFILES_PATH") or home / "profiles.toml").expanduser()
+    profiles = Path(os.environ.get("PREFECT_PROFILES_PATH") or prefect_home() / "profiles.toml").expanduser()
     try:
         data = tomllib.loads(profiles.read_text())
         active = os.environ.get("PREFECT_PROFILE") or data.get("active", "ephemeral")
@@ -183,7 +190,7 @@ class EarlyServer:
         # bench running two runs) would each create and migrate the same SQLite database, and
         # all but one server would die on "table ... already exists". Whoever holds this lock
         # starts its server alone; the lock is let go once that server answers (``wait``).
-        self._start_lock = _lock_server_start(Path(os.environ.get("PREFECT_HOME") or "~/.prefect").expanduser())
+        self._start_lock = _lock_server_start(prefect_home())
         env = dict(os.environ, PREFECT_UI_ENABLED="0", PREFECT__SERVER_EPHEMERAL="1", PREFECT__SERVER_FINAL="1")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "--app-dir", str(package.parent), "--factory",
@@ -242,14 +249,14 @@ class EarlyServer:
             del os.environ["PREFECT_API_URL"]
 
 
-def _lock_server_start(prefect_home):
+def _lock_server_start(home):
     """An exclusive ``flock`` on ``<prefect home>/gear-server-start.lock``, waited for; the
     open file is returned (closing it lets go). ``None`` where the home cannot be written."""
     import fcntl
 
     try:
-        prefect_home.mkdir(parents=True, exist_ok=True)
-        handle = open(prefect_home / "gear-server-start.lock", "a")
+        home.mkdir(parents=True, exist_ok=True)
+        handle = open(home / "gear-server-start.lock", "a")
     except OSError:
         return None  # a read-only home: Prefect itself will say what is wrong
     fcntl.flock(handle, fcntl.LOCK_EX)
