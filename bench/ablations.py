@@ -29,7 +29,6 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
-from threading import Lock
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -85,16 +84,16 @@ def commit() -> str:
         return "unknown"
 
 
-def keep(path: Path, env: str, steps: int, row: dict, lock: Lock) -> None:
+def keep(path: Path, env: str, steps: int, row: dict) -> None:
     """Merge one finished run into the kept file (a run named again replaces the old one)."""
     entry = {"variant": row["variant"], "seed": row["seed"], "steps": steps, "commit": commit(),
              "sets": variants()[row["variant"]], "wall_s": round(row["wall_s"], 1),
              **{key: {str(int(k)): round(v, 4) for k, v in sorted(row[key].items())}
                 for key in ("success", "greedy", "memory", "lo", "hi", "labels")}}
     path.parent.mkdir(parents=True, exist_ok=True)
-    # the lock file keeps two instances of this script (other variants, same env) from
-    # losing each other's runs between their read and their write
-    with lock, open(path.with_suffix(".lock"), "w") as lock_file:
+    # called from the main thread only; the lock file keeps two instances of this script
+    # (other variants, same env) from losing each other's runs between their read and write
+    with open(path.with_suffix(".lock"), "w") as lock_file:
         fcntl.flock(lock_file, fcntl.LOCK_EX)
         data = load(path, env)
         data["runs"][f"{row['variant']}/s{row['seed']}"] = entry
@@ -187,7 +186,6 @@ def main() -> int:
         kept = load(path, args.env)["runs"]
         jobs = [(n, s) for s in args.seeds for n in names if args.rerun or f"{n}/s{s}" not in kept]
         out = Path(args.out or ROOT / "bench" / "results" / f"ablations_{args.env}")
-        lock = Lock()
         print(f"{len(jobs)} runs to go ({args.jobs} at a time): {', '.join(f'{n}/s{s}' for n, s in jobs)}", flush=True)
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = {pool.submit(run_one, out, n, known[n], args.env, args.steps, s, args.eval_episodes,
@@ -199,7 +197,7 @@ def main() -> int:
                     failed.append(str(exc))
                     print(f"[{done}/{len(jobs)}] {exc}", flush=True)
                     continue
-                keep(path, args.env, args.steps, row, lock)
+                keep(path, args.env, args.steps, row)
                 print(f"[{done}/{len(jobs)}] {row['variant']}/s{row['seed']} kept ({row['wall_s'] / 60:.0f} min)",
                       flush=True)
     md, png = report(path, args.env)
