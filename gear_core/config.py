@@ -16,6 +16,19 @@ LABELERS = ("oracle", "web", "mturk")
 LABEL_QUERIES = ("random", "ranked")
 
 
+def label_stretches(schedule: str) -> tuple[tuple[int, int], ...]:
+    """``label_schedule``'s stretches: ``"100x5,20x25"`` -> ((100, 5), (20, 25)), that is 100
+    comparisons a round for 5 rounds, then 20 a round for 25; "" -> ()."""
+    stretches = []
+    for part in schedule.replace(" ", "").split(",") if schedule.strip() else ():
+        count, sep, rounds = part.partition("x")
+        if not (sep and count.isdigit() and rounds.isdigit() and int(rounds) > 0):
+            raise ValueError(f"label_schedule {schedule!r}: {part!r} is not COUNTxROUNDS; accepted: stretches such "
+                             "as '100x5,20x25' (100 a round for 5 rounds, then 20 a round for 25, none after)")
+        stretches.append((int(count), int(rounds)))
+    return tuple(stretches)
+
+
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
         if not value > 0:
@@ -365,6 +378,10 @@ class RunConfig:
         a teleoperation script take them, and each counts in the step budget.
     labels_per_round: comparisons requested per round (None, the default: the env's, 25 on
         Four Rooms and 100 elsewhere; 0 asks none).
+    label_schedule: comparisons a round by stretches of rounds, ``"N1xR1,N2xR2,..."``: N1 a
+        round for the first R1 rounds, then N2 a round for the next R2, and none after the
+        last stretch (``max_labels`` still caps the total); empty, the default:
+        ``labels_per_round`` every round. Not both.
     max_labels: stop requesting once this many have been requested (0 = no cap; None,
         the default: the env's ``label_budget``, 300 for Four Rooms, no cap elsewhere).
     label_queries: which pairs are asked: ``random`` (uniform over the recent rounds'
@@ -407,6 +424,7 @@ class RunConfig:
     warmup_steps: int = 1000
     demos: int = 0
     labels_per_round: int | None = None
+    label_schedule: str = ""
     max_labels: int | None = None
     label_queries: str = "random"
     label_top_fraction: float = 0.1
@@ -448,6 +466,9 @@ class RunConfig:
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
         if any(v is not None and v < 0 for v in (self.labels_per_round, self.max_labels)):
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
+        if label_stretches(self.label_schedule) and self.labels_per_round is not None:
+            raise ValueError(f"label_schedule={self.label_schedule!r} and labels_per_round={self.labels_per_round} "
+                             "both set the comparisons a round; accepted: one of them")
         if self.label_queries not in LABEL_QUERIES:
             raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
         if not 0.0 < self.label_top_fraction <= 1.0:
@@ -488,8 +509,20 @@ class RunConfig:
         return env_state_jitter if self.policy.state_jitter is None else self.policy.state_jitter
 
     def labels_each_round(self, env_labels_per_round: int) -> int:
-        """The comparisons the run asks a round."""
+        """The comparisons the run asks a round without a ``label_schedule``."""
         return env_labels_per_round if self.labels_per_round is None else self.labels_per_round
+
+    def labels_in_round(self, round_index: int, env_labels_per_round: int) -> int:
+        """The comparisons the run asks in round ``round_index`` (its schedule's, else
+        ``labels_each_round``); ``max_labels`` applies on top."""
+        stretches = label_stretches(self.label_schedule)
+        if not stretches:
+            return self.labels_each_round(env_labels_per_round)
+        for count, rounds in stretches:
+            if round_index < rounds:
+                return count
+            round_index -= rounds
+        return 0
 
     @property
     def learner(self) -> str:

@@ -109,9 +109,10 @@ def _previous(store, task_name: str, round_index: int) -> dict:
 
 def _own_pairs(ctx: RunContext, round_index: int, request_id: str, requested: set[str], pending: dict) -> pd.DataFrame:
     """This round's comparisons: the stored ones when a try of this round failed before
-    a crash, else new pairs (within ``labels_per_round`` and the run's ``max_labels``)."""
+    a crash, else new pairs (within the round's count, ``RunConfig.labels_in_round``, and
+    the run's ``max_labels``)."""
     c, store = ctx.config, ctx.store
-    n, cap = c.labels_each_round(ctx.spec.labels_per_round), c.label_cap(ctx.spec.label_budget)
+    n, cap = c.labels_in_round(round_index, ctx.spec.labels_per_round), c.label_cap(ctx.spec.label_budget)
     if not n:  # a run that asks none
         return pd.DataFrame()
     if store.has_unasked(request_id):

@@ -446,3 +446,20 @@ def test_a_run_asks_at_most_the_env_s_label_budget_unless_its_config_says_otherw
         RunConfig(max_labels=-1)
     with pytest.raises(ValueError, match="labels_per_round and max_labels must be >= 0"):
         RunConfig(labels_per_round=-5)
+
+
+def test_a_label_schedule_asks_each_stretch_s_count_for_its_rounds_and_none_after():
+    from gear_core.config import RunConfig, label_stretches
+
+    c = RunConfig(env="locobot", label_schedule="100x5, 20x25")
+    assert label_stretches(c.label_schedule) == ((100, 5), (20, 25))
+    asked = [c.labels_in_round(r, 100) for r in range(40)]
+    assert asked == [100] * 5 + [20] * 25 + [0] * 10 and sum(asked) == 1000
+    assert RunConfig(labels_per_round=40).labels_in_round(39, 100) == 40  # no schedule: every round the same
+    assert RunConfig().labels_in_round(7, 25) == 25  # nor a count: the env's
+    assert RunConfig.from_dict(c.to_dict()).labels_in_round(29, 100) == 20
+    for bad in ("100", "100x", "x5", "100x0", "-1x5", "100x5;20x2"):
+        with pytest.raises(ValueError, match="is not COUNTxROUNDS; accepted: stretches such as '100x5,20x25'"):
+            RunConfig(label_schedule=bad)
+    with pytest.raises(ValueError, match="label_schedule='100x5' and labels_per_round=40 both set"):
+        RunConfig(label_schedule="100x5", labels_per_round=40)
