@@ -58,6 +58,8 @@ class EnvSpec:
         ``max_labels`` to the env (0: no cap), as measured for the env (bench/RESULTS.md).
     labels_per_round: the comparisons asked a round when the config leaves
         ``labels_per_round`` to the env.
+    label_queries: which pairs are asked (``RunConfig.label_queries``) when the config
+        leaves it to the env: ``random`` or ``ranked``.
     state_jitter: the policy's ``state_jitter`` when the config leaves it to the env
         (state units, every dimension; 0: none).
     density_kind: the reachability model of ``gear`` when the config does not set
@@ -87,6 +89,7 @@ class EnvSpec:
     direction_meanings: tuple[str, ...] = field(default=())
     label_budget: int = 0
     labels_per_round: int = 100
+    label_queries: str = "random"
     state_jitter: float = 0.0
     density_kind: str = "tabular"
     oracles: tuple[str, ...] = field(default=())

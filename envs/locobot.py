@@ -81,6 +81,14 @@ LOCOBOT_SPEC = EnvSpec(
     # autoregressive density beside the tabular one") the autoregressive density reaches 0.9 on
     # all of them and stays at or above 0.83, the table on one, which then falls to 0.00
     density_kind="autoregressive",
+    # 40 comparisons a round up to 1,000, asked about the states the proximity model ranks
+    # closest: 0.9 from rho_0 on 3 of 3 seeds (29k / 11k / 23k steps), where uniform pairs
+    # reached it on two of three with 1,000 labels asked 40 or 100 a round, and 100 a round
+    # without a cap (5,400 labels by 54k) at 37k / 29k / 23k (bench/RESULTS.md, "LoCoBot:
+    # 1,000 labels")
+    labels_per_round=40,
+    label_budget=1000,
+    label_queries="ranked",
     forward_goal=(-2.25, 1.25, 0.5),
     backward_goal=(2.0, -1.0, 0.0),
     action_names=ACTION_NAMES,

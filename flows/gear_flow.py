@@ -236,6 +236,7 @@ def effective_params(config: RunConfig) -> dict[str, str]:
         "effective.labels_per_round": (f"schedule {config.label_schedule}" if label_stretches(config.label_schedule)
                                        else str(config.labels_each_round(spec.labels_per_round))),
         "effective.max_labels": str(config.label_cap(spec.label_budget)),
+        "effective.label_queries": config.queries(spec.label_queries),
         "effective.policy.state_jitter": str(config.policy_state_jitter(spec.state_jitter)),
         "effective.oracle": config.oracle or (spec.oracles[0] if spec.oracles else "the env's"),
         "env.state_dim": str(spec.state_dim), "env.n_actions": str(spec.n_actions),

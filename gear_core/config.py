@@ -354,6 +354,9 @@ LEGACY_VALUES: dict[str, dict] = {
 # The oracle a run stored before ``RunConfig.oracle`` existed used, by env (others: the
 # env's only one).
 LEGACY_ORACLES: dict[str, str] = {"pusher": "straight"}
+# The label schedule a run stored before ``RunConfig.label_schedule`` existed asked when its
+# config left it to the env, by env (the env's count, cap and queries since changed).
+LEGACY_LABELS: dict[str, dict] = {"locobot": {"labels_per_round": 100, "max_labels": 0, "label_queries": "random"}}
 
 
 @dataclass(frozen=True)
@@ -386,7 +389,8 @@ class RunConfig:
         the default: the env's ``label_budget``, 300 for Four Rooms, no cap elsewhere).
     label_queries: which pairs are asked: ``random`` (uniform over the recent rounds'
         states) or ``ranked`` (among the states the latest proximity model ranks
-        closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py).
+        closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py);
+        None, the default: the env's (``ranked`` on LoCoBot, ``random`` elsewhere).
     label_top_fraction: with ``ranked``, the share of the pool that counts as "closest".
     oracle: the env's synthetic human (its ``EnvSpec.oracles``: the oracle distance the
         oracle labeller, FBRL's reward and the logged distances use); empty, the default:
@@ -426,7 +430,7 @@ class RunConfig:
     labels_per_round: int | None = None
     label_schedule: str = ""
     max_labels: int | None = None
-    label_queries: str = "random"
+    label_queries: str | None = None
     label_top_fraction: float = 0.1
     oracle: str = ""
     oracle_noise: float = 0.0
@@ -469,7 +473,7 @@ class RunConfig:
         if label_stretches(self.label_schedule) and self.labels_per_round is not None:
             raise ValueError(f"label_schedule={self.label_schedule!r} and labels_per_round={self.labels_per_round} "
                              "both set the comparisons a round; accepted: one of them")
-        if self.label_queries not in LABEL_QUERIES:
+        if self.label_queries is not None and self.label_queries not in LABEL_QUERIES:
             raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
         if not 0.0 < self.label_top_fraction <= 1.0:
             raise ValueError(f"label_top_fraction must be in (0, 1], got {self.label_top_fraction!r}")
@@ -499,6 +503,10 @@ class RunConfig:
     @property
     def subgoal_strategy(self) -> str:
         return parts.method(self.method).subgoals
+
+    def queries(self, env_label_queries: str) -> str:
+        """Which pairs the run asks (``label_queries``; None: the env's)."""
+        return env_label_queries if self.label_queries is None else self.label_queries
 
     def label_cap(self, env_label_budget: int) -> int:
         """The most comparisons the run asks (0: no cap)."""
@@ -587,6 +595,10 @@ class RunConfig:
 
         d = dict(d)
         d.setdefault("oracle", LEGACY_ORACLES.get(d.get("env"), ""))  # stored before the choice: the old one
+        if "label_schedule" not in d:  # stored before: what "the env's" label schedule was then
+            for key, value in LEGACY_LABELS.get(d.get("env"), {}).items():
+                if d.get(key) is None:
+                    d[key] = value
         pol = dict(d.pop("policy"))
         pol["network"] = net(pol["network"])
         prox = dict(d.pop("proximity"))

@@ -59,7 +59,8 @@ def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.Data
     rng = np.random.default_rng(ctx.seed_for("pairs", round_index))
     forward = np.arange(n_pairs) % 2 == 0
     goals = np.where(forward[:, None], env.forward_goal, env.backward_goal)
-    model = load_latest_proximity(ctx, upto_round=round_index - 1) if ctx.config.label_queries == "ranked" else None
+    ranked = ctx.config.queries(ctx.spec.label_queries) == "ranked"
+    model = load_latest_proximity(ctx, upto_round=round_index - 1) if ranked else None
     if model is None:
         i, j = random_pairs(len(states), n_pairs, rng)
     else:

@@ -433,8 +433,12 @@ def test_a_run_asks_at_most_the_env_s_label_budget_unless_its_config_says_otherw
     from envs import env_spec
     from gear_core.config import RunConfig
 
-    assert env_spec("four_rooms").label_budget == 300 and env_spec("locobot").label_budget == 0
-    assert env_spec("four_rooms").labels_per_round == 25 and env_spec("locobot").labels_per_round == 100
+    assert env_spec("four_rooms").label_budget == 300 and env_spec("locobot").label_budget == 1000
+    assert env_spec("pusher").label_budget == 0 and env_spec("pusher").labels_per_round == 100
+    assert env_spec("four_rooms").labels_per_round == 25 and env_spec("locobot").labels_per_round == 40
+    assert env_spec("locobot").label_queries == "ranked" and env_spec("four_rooms").label_queries == "random"
+    assert RunConfig().label_queries is None and RunConfig().queries("ranked") == "ranked"
+    assert RunConfig(label_queries="random").queries("ranked") == "random"
     assert RunConfig().labels_per_round is None and RunConfig().max_labels is None
     assert RunConfig().labels_each_round(25) == 25 and RunConfig(labels_per_round=0).labels_each_round(25) == 0
     assert RunConfig().label_cap(300) == 300 and RunConfig().label_cap(0) == 0  # the env's
@@ -442,6 +446,14 @@ def test_a_run_asks_at_most_the_env_s_label_budget_unless_its_config_says_otherw
     assert RunConfig(max_labels=2000).label_cap(300) == 2000
     stored = RunConfig(labels_per_round=100, max_labels=0).to_dict()  # a run stored before: 100 a round, no cap
     assert RunConfig.from_dict(stored).label_cap(300) == 0 and RunConfig.from_dict(stored).labels_per_round == 100
+    # a LoCoBot run stored before its schedule changed (no label_schedule field, its count, cap
+    # and queries left to the env) resumes asking what it asked: 100 a round, no cap, uniform pairs
+    before = RunConfig(env="locobot").to_dict() | {"label_queries": "random"}
+    del before["label_schedule"]
+    old = RunConfig.from_dict(before)
+    assert (old.labels_in_round(30, 40), old.label_cap(1000), old.queries("ranked")) == (100, 0, "random")
+    new = RunConfig.from_dict(RunConfig(env="locobot").to_dict())  # a run stored now keeps the env's
+    assert (new.labels_in_round(30, 40), new.label_cap(1000), new.queries("ranked")) == (40, 1000, "ranked")
     with pytest.raises(ValueError, match="max_labels must be >= 0"):
         RunConfig(max_labels=-1)
     with pytest.raises(ValueError, match="labels_per_round and max_labels must be >= 0"):
