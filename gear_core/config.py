@@ -380,13 +380,14 @@ class RunConfig:
         forward and backward (GEAR's "a few teleoperated trajectories"); only envs with
         a teleoperation script take them, and each counts in the step budget.
     labels_per_round: comparisons requested per round (None, the default: the env's, 25 on
-        Four Rooms and 100 elsewhere; 0 asks none).
+        Four Rooms, 40 on LoCoBot and 100 elsewhere; 0 asks none).
     label_schedule: comparisons a round by stretches of rounds, ``"N1xR1,N2xR2,..."``: N1 a
         round for the first R1 rounds, then N2 a round for the next R2, and none after the
         last stretch (``max_labels`` still caps the total); empty, the default:
         ``labels_per_round`` every round. Not both.
     max_labels: stop requesting once this many have been requested (0 = no cap; None,
-        the default: the env's ``label_budget``, 300 for Four Rooms, no cap elsewhere).
+        the default: the env's ``label_budget``, 300 for Four Rooms, 1,000 for LoCoBot, no
+        cap elsewhere).
     label_queries: which pairs are asked: ``random`` (uniform over the recent rounds'
         states) or ``ranked`` (among the states the latest proximity model ranks
         closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py);
