@@ -22,7 +22,7 @@ def label_stretches(schedule: str) -> tuple[tuple[int, int], ...]:
     stretches = []
     for part in schedule.replace(" ", "").split(",") if schedule.strip() else ():
         count, sep, rounds = part.partition("x")
-        if not (sep and count.isdigit() and rounds.isdigit() and int(rounds) > 0):
+        if not (sep and count.isdecimal() and rounds.isdecimal() and int(rounds) > 0):
             raise ValueError(f"label_schedule {schedule!r}: {part!r} is not COUNTxROUNDS; accepted: stretches such "
                              "as '100x5,20x25' (100 a round for 5 rounds, then 20 a round for 25, none after)")
         stretches.append((int(count), int(rounds)))

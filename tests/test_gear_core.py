@@ -470,7 +470,7 @@ def test_a_label_schedule_asks_each_stretch_s_count_for_its_rounds_and_none_afte
     assert RunConfig(labels_per_round=40).labels_in_round(39, 100) == 40  # no schedule: every round the same
     assert RunConfig().labels_in_round(7, 25) == 25  # nor a count: the env's
     assert RunConfig.from_dict(c.to_dict()).labels_in_round(29, 100) == 20
-    for bad in ("100", "100x", "x5", "100x0", "-1x5", "100x5;20x2"):
+    for bad in ("100", "100x", "x5", "100x0", "-1x5", "100x5;20x2", "2²x5"):
         with pytest.raises(ValueError, match="is not COUNTxROUNDS; accepted: stretches such as '100x5,20x25'"):
             RunConfig(label_schedule=bad)
     with pytest.raises(ValueError, match="label_schedule='100x5' and labels_per_round=40 both set"):
