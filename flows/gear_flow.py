@@ -44,7 +44,7 @@ from dataclasses import replace
 from prefect import flow, get_run_logger
 
 from flows.overrides import apply_overrides
-from gear_core.config import RunConfig, label_stretches
+from gear_core.config import RunConfig
 from infra.blob_store import open_store
 from infra.crash_points import crash_point
 from infra.progress import report_phase, report_progress
@@ -233,7 +233,7 @@ def effective_params(config: RunConfig) -> dict[str, str]:
     return {
         "effective.density.bins": str(tuple(config.density.bins or spec.density_bins)),
         "effective.exploration.episode_length": str(config.exploration.episode_length or spec.episode_length),
-        "effective.labels_per_round": (f"schedule {config.label_schedule}" if label_stretches(config.label_schedule)
+        "effective.labels_per_round": (f"schedule {config.label_schedule}" if config.label_schedule.strip()
                                        else str(config.labels_each_round(spec.labels_per_round))),
         "effective.max_labels": str(config.label_cap(spec.label_budget)),
         "effective.label_queries": config.queries(spec.label_queries),
