@@ -49,6 +49,9 @@ from gear_core.evaluation import evaluate_policy, wilson_interval  # noqa: E402
 from infra.checkpoints import policy_from_bytes  # noqa: E402
 
 
+MODES = ("sampled", "greedy", "memory")
+
+
 def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
     out = []
     for p in (run_dir / "checkpoints").glob("policy-*.pt"):
@@ -163,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--temperature", type=float, default=1.0, help="the sampled evaluation's temperature")
     ap.add_argument("--every", type=int, default=1, help="evaluate every n-th checkpoint (and the last)")
+    ap.add_argument("--from-round", type=int, default=0,
+                    help="only the checkpoints of this round and later (e.g. from a run's first >= 0.9)")
+    ap.add_argument("--modes", default="sampled,greedy,memory",
+                    help="comma-separated rollout modes among sampled, greedy, memory")
     ap.add_argument("--diagnose", action="store_true", help="sort the greedy failures by how they end")
     ap.add_argument("--endings", action="store_true",
                     help="count where the sampled policy's failed episodes end (goal dimensions, rounded to --cell)")
@@ -172,17 +179,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=12345)
     ap.add_argument("--json", type=Path, help="write the rows here too")
     args = ap.parse_args(argv)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not modes or any(m not in MODES for m in modes):
+        ap.error(f"--modes {args.modes!r}: give one or more of {', '.join(MODES)}, comma-separated")
     torch.set_num_threads(int(os.environ.get("GEAR_TORCH_THREADS", "1")))
     all_rows = []
     summary = []
     for run_dir in args.runs:
         cfg = run_config(run_dir)
         env_name = cfg["env"]
-        cks = checkpoints(run_dir)
+        cks = [c for c in checkpoints(run_dir) if c[0] >= args.from_round]
+        if not cks:
+            print(f"{run_dir}: no policy checkpoint at round >= {args.from_round}", file=sys.stderr)
+            return 2
         chosen = [c for i, c in enumerate(cks) if i % args.every == 0 or i == len(cks) - 1]
         print(f"\n## {run_dir}  (env {env_name}, seed {cfg.get('seed')}, {args.episodes} episodes from rho_0)\n")
-        head = "| round | env steps | sampled T={:g} [95% CI] | greedy [95% CI] | greedy with memory [95% CI] |".format(
-            args.temperature)
+        titles = {"sampled": f"sampled T={args.temperature:g}", "greedy": "greedy",
+                  "memory": "greedy with memory"}
+        head = "| round | env steps |" + "".join(f" {titles[m]} [95% CI] |" for m in modes)
         if args.centre_start:
             head += " from the rho_0 centre: sampled / greedy |"
         if args.diagnose:
@@ -196,15 +210,14 @@ def main(argv: list[str] | None = None) -> int:
             policy, _ = policy_from_bytes(path.read_bytes())
             make = lambda: make_env(env_name)  # noqa: E731
             res = {}
-            for mode, temp, memory in (("sampled", args.temperature, False), ("greedy", 0.0, False),
-                                       ("memory", 0.0, True)):
+            for mode in modes:
+                temp, memory = (args.temperature, False) if mode == "sampled" else (0.0, mode == "memory")
                 rng = np.random.default_rng(args.seed)
                 res[mode] = int(evaluate_policy(make, policy, args.episodes, rng, temperature=temp,
                                                 memory=memory).success.sum())
             row = {"run": str(run_dir), "seed": cfg.get("seed"), "round": r, "env_steps": steps_through_round(cfg, r),
                    **{mode: res[mode] / args.episodes for mode in res}, "episodes": args.episodes}
-            line = (f"| {r} | {row['env_steps']} | {fmt(res['sampled'], args.episodes)} | "
-                    f"{fmt(res['greedy'], args.episodes)} | {fmt(res['memory'], args.episodes)} |")
+            line = f"| {r} | {row['env_steps']} |" + "".join(f" {fmt(res[m], args.episodes)} |" for m in modes)
             if args.centre_start:
                 centre = make_env(env_name).backward_goal
                 c = [success_from(env_name, policy, centre, args.episodes, t, np.random.default_rng(args.seed))
@@ -225,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                 line += " " + (", ".join(f"{c}: {n}" for c, n in d["endings"].items()) or "-") + " |"
             print(line, flush=True)
             rows.append(row)
-        for mode in ("sampled", "greedy", "memory"):
+        for mode in modes:
             st = stability([x[mode] for x in rows])
             first = rows[st["first_index"]]["env_steps"] if st["reached"] else None
             summary.append((str(run_dir), cfg.get("seed"), mode, st, first, rows[-1][mode]))
