@@ -5,6 +5,7 @@ rollouts that fail, why they fail.
 
     GEAR_TORCH_THREADS=1 .venv/bin/python bench/greedy_mode.py /tmp/gm/base_s0/runs/base_s0 --episodes 100
     GEAR_TORCH_THREADS=1 .venv/bin/python bench/greedy_mode.py RUN_DIR ... --every 5 --diagnose
+    GEAR_TORCH_THREADS=1 .venv/bin/python bench/greedy_mode.py RUN_DIR --from-round 28 --every 2 --modes sampled
 
 RUN_DIR is a run's folder in a local data dir (``<data-dir>/runs/<run-id>``, holding
 ``checkpoints/policy-NNNNNN.pt`` and ``run.json``). Every checkpoint is rolled out from
@@ -12,6 +13,9 @@ rho_0 with ``gear_core.evaluation.evaluate_policy`` (the task goal commanded, th
 evaluation horizon), sampled at ``--temperature`` (1.0: the run's reported
 ``eval_success_rate``), greedy, and greedy with a memory of the moves tried (the run's
 ``eval_memory_success_rate``); the same seed for every checkpoint.
+
+``--from-round R`` takes only the checkpoints of round R and later (a run's checkpoints after
+its first 0.9, say, evaluated again to +-0.1); ``--modes`` picks which of the three to roll out.
 
 ``--centre-start`` also rolls the policy out from exactly the centre of rho_0 (the
 backward goal, on the 0.05 grid the collection's states lie on), without rho_0's noise.
