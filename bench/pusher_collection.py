@@ -34,8 +34,15 @@ sys.path.insert(0, str(ROOT))
 
 import envs.pusher as pusher  # noqa: E402
 from envs import make_env  # noqa: E402
+from tasks.buffer import frame_states  # noqa: E402
 
-STATE = ["obs_0", "obs_1", "obs_2", "obs_3"]
+PUCK = list(pusher.PUSHER_SPEC.goal_dims)  # the puck's place: the state dims the goal test reads
+STATE_DIM = pusher.PUSHER_SPEC.state_dim
+
+
+def puck_of(df: pd.DataFrame, prefix: str) -> np.ndarray:
+    """The puck's (x, y) of each row's ``prefix`` state (obs, next_obs, subgoal)."""
+    return frame_states(df, prefix, STATE_DIM)[:, PUCK]
 
 
 def at_edge(puck: np.ndarray, low: np.ndarray, high: np.ndarray, tol: float) -> np.ndarray:
@@ -50,11 +57,11 @@ def collection_summary(run_dir: Path, edge_tol: float) -> dict:
         raise SystemExit(f"{run_dir}: no shard after the warm start")
     d = pd.concat(rounds, ignore_index=True)
     forward = d["direction"].to_numpy() == 0
-    puck = d[["obs_2", "obs_3"]].to_numpy()
+    puck = puck_of(d, "obs")
     policy_steps = ~d["random_exploration"].to_numpy()
-    asks_move = np.abs(d[["subgoal_2", "subgoal_3"]].to_numpy() - puck).max(axis=1) > 0.02
-    moved = np.abs(d[["next_obs_2", "next_obs_3"]].to_numpy() - puck).max(axis=1) > 1e-4
-    still = sum(1 for f in rounds if np.ptp(f[["obs_2", "obs_3"]].to_numpy(), axis=0).max() < 0.01)
+    asks_move = np.abs(puck_of(d, "subgoal") - puck).max(axis=1) > 0.02
+    moved = np.abs(puck_of(d, "next_obs") - puck).max(axis=1) > 1e-4
+    still = sum(1 for f in rounds if np.ptp(puck_of(f, "obs"), axis=0).max() < 0.01)
     success = d["is_success"].to_numpy()
     return {
         "run": run_dir.name, "rounds": len(rounds), "stored": len(d),
@@ -82,7 +89,7 @@ def random_walk(margin: float, steps: int, seed: int, edge_tol: float) -> tuple[
         edge_steps = stay = longest = 0
         for _ in range(steps):
             env.step(int(rng.integers(env.spec_.n_actions)))
-            if at_edge(env.state[2:4], low, high, edge_tol):
+            if at_edge(env.state[PUCK], low, high, edge_tol):
                 edge_steps += 1
                 stay += 1
                 longest = max(longest, stay)
