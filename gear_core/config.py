@@ -261,7 +261,12 @@ class ExplorationConfig:
         nowhere (``policy.blocked_weight``; issue 15), the default; off (the GEAR code's
         way) they are dropped. On v0 of Four Rooms alone it cost seed 1 its sampled rate;
         on v1 with ``policy.erase_loops`` and the env's ``policy.state_jitter`` it is the
-        best measured (bench/RESULTS.md, "Four Rooms v1")."""
+        best measured (bench/RESULTS.md, "Four Rooms v1").
+    skip_reached: gear's reachable candidates leave out those whose goal dimensions are
+        already within the env's success threshold of where the robot is (off by default).
+        On the pusher (goals: the puck's place) a sub-goal that differs from the state in
+        the hand alone counts as reached at once and never asks the puck to move
+        (bench/RESULTS.md, "Block Pusher: sub-goals that move the puck")."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -274,6 +279,7 @@ class ExplorationConfig:
     episode_length: int = 0
     cut_stalled: bool = True
     keep_blocked: bool = True
+    skip_reached: bool = False
 
     def __post_init__(self) -> None:
         if self.episode_length < 0:

@@ -144,13 +144,23 @@ class _Recorder:
         return out
 
 
+def already_reached(state: np.ndarray, candidates: np.ndarray, goal_index: np.ndarray, radius: float) -> np.ndarray:
+    """Mask of the candidates whose goal dimensions lie within ``radius`` of ``state``'s:
+    commanded, they would count as reached before the robot moved."""
+    gap = np.asarray(candidates, dtype=np.float64)[:, goal_index] - np.asarray(state, dtype=np.float64)[goal_index]
+    return np.linalg.norm(gap, axis=1) < radius
+
+
 def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidates: np.ndarray | None,
                    proximity: _Proximity | None, density: _Density | None, density_threshold: float,
-                   config: ExplorationConfig, rng: np.random.Generator, stats: ExplorationStats) -> np.ndarray | None:
+                   config: ExplorationConfig, rng: np.random.Generator, stats: ExplorationStats,
+                   goal_index: np.ndarray | None = None, success_threshold: float = 0.0) -> np.ndarray | None:
     """The sub-goal to command, or None for random exploration. ``strategy``: a sub-goal
     strategy of ``gear_core.parts.SUBGOAL_STRATEGIES`` (``task_goal``: the goal itself;
     ``proximity``: the candidate closest to it by ``proximity``; ``proximity_reachable``:
-    the closest among those ``density`` says are reachable from ``state``)."""
+    the closest among those ``density`` says are reachable from ``state``). With
+    ``config.skip_reached`` the reachable candidates exclude those already reached from
+    ``state`` (``already_reached`` on ``goal_index`` within ``success_threshold``)."""
     if strategy not in SUBGOAL_STRATEGIES:
         raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: {', '.join(SUBGOAL_STRATEGIES)}")
     if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
@@ -164,6 +174,9 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     mask = None
     if strategy == "proximity_reachable" and density is not None:
         mask = density.reachable(state, cand, density_threshold)
+        if config.skip_reached:
+            index = np.arange(len(state)) if goal_index is None else goal_index
+            mask = mask & ~already_reached(state, cand, index, success_threshold)
         stats.candidates_seen += n
         stats.candidates_reachable += int(mask.sum())
     idx = sample_subgoal(dist, mask, config.temperature, rng)
@@ -233,7 +246,7 @@ def explore(env, n_steps: int, strategy: str, policy: _Policy | None, proximity:
             s = env.state
             if policy is not None and random_left == 0 and (need_subgoal or t % config.subgoal_every == 0):
                 subgoal = choose_subgoal(strategy, s, goal, candidates, proximity, density, density_threshold,
-                                         config, rng, stats)
+                                         config, rng, stats, goal_index, spec.success_threshold)
                 stats.subgoal_choices += 1
                 need_subgoal = False
                 if subgoal is None:

@@ -178,6 +178,47 @@ def test_exploration_falls_back_to_random_when_nothing_is_reachable():
     assert st.no_reachable >= 1
 
 
+class _AllReachable:
+    def reachable(self, state, candidates, threshold):
+        return np.ones(len(candidates), dtype=bool)
+
+
+def test_skip_reached_leaves_out_candidates_whose_goal_dims_are_already_reached():
+    """The pusher's goals are the puck: a candidate that differs from the state in the
+    hand alone would count as reached at once; with skip_reached only candidates whose
+    puck lies farther than the success threshold can be chosen."""
+    env = make_env("pusher")
+    env.reset(seed=0)
+    spec = env.spec_
+    state = env.state
+    rng = np.random.default_rng(0)
+    hand_only = np.repeat(state[None], 30, axis=0)
+    hand_only[:, :2] += rng.uniform(-0.1, 0.1, (30, 2))  # the hand elsewhere, the puck where it is
+    moved = hand_only[:3].copy()
+    moved[:, 2] += np.array([0.06, 0.1, 0.2])  # the puck 6, 10, 20 cm along x
+    cands = np.tile(np.vstack([hand_only, moved]), (10, 1))  # 330 candidates: each draw sees the moved ones
+    cfg = ExplorationConfig(n_candidates=10_000, skip_reached=True)
+    picks = set()
+    for seed in range(20):
+        stats = ExplorationStats()
+        sub = choose_subgoal("proximity_reachable", state, env.forward_goal, cands, _ConstDistance(), _AllReachable(), 5.0,
+                             cfg, np.random.default_rng(seed), stats, spec.goal_index, spec.success_threshold)
+        assert stats.candidates_reachable < stats.candidates_seen
+        assert np.linalg.norm((sub - state)[spec.goal_index]) >= spec.success_threshold
+        picks.add(round(float(sub[2] - state[2]), 2))
+    assert picks <= {0.06, 0.1, 0.2} and len(picks) >= 2
+    # without it, hand-only candidates dominate the draw (30 of 33)
+    off = [choose_subgoal("proximity_reachable", state, env.forward_goal, cands, _ConstDistance(), _AllReachable(), 5.0,
+                          ExplorationConfig(n_candidates=10_000), np.random.default_rng(seed), ExplorationStats(),
+                          spec.goal_index, spec.success_threshold) for seed in range(20)]
+    assert sum(np.linalg.norm((o - state)[spec.goal_index]) < spec.success_threshold for o in off) >= 12
+    # every candidate already reached: nothing to command, the robot explores at random
+    stats = ExplorationStats()
+    assert choose_subgoal("proximity_reachable", state, env.forward_goal, hand_only, _ConstDistance(), _AllReachable(), 5.0,
+                          cfg, np.random.default_rng(0), stats, spec.goal_index, spec.success_threshold) is None
+    assert stats.no_reachable == 1 and stats.candidates_reachable == 0
+
+
 def test_exploration_alternates_goals_and_stops_trigger_random_steps():
     env = make_env("four_rooms")
     env.reset(seed=0)
