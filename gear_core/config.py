@@ -242,6 +242,9 @@ class DensityConfig:
             raise ValueError(f"DensityConfig.bins must be positive integers (one per state dimension), got {self.bins!r}")
 
 
+UNREACHABLE_CHOICES = ("random", "goal", "proximity")
+
+
 @dataclass(frozen=True)
 class ExplorationConfig:
     """subgoal_every: k, steps between sub-goal choices. n_candidates: N states drawn
@@ -266,7 +269,10 @@ class ExplorationConfig:
         already within the env's success threshold of where the robot is (off by default).
         On the pusher (goals: the puck's place) a sub-goal that differs from the state in
         the hand alone counts as reached at once and never asks the puck to move
-        (bench/RESULTS.md, "Block Pusher: sub-goals that move the puck")."""
+        (bench/RESULTS.md, "Block Pusher: sub-goals that move the puck").
+    unreachable: what gear commands when no candidate is reachable: ``random`` (H random
+        actions, the GEAR code's way; the default), ``goal`` (the episode's goal itself,
+        as GCSL) or ``proximity`` (the closest candidate not yet reached, as HuGE)."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -280,8 +286,12 @@ class ExplorationConfig:
     cut_stalled: bool = True
     keep_blocked: bool = True
     skip_reached: bool = False
+    unreachable: str = "random"
 
     def __post_init__(self) -> None:
+        if self.unreachable not in UNREACHABLE_CHOICES:
+            raise ValueError(f"ExplorationConfig.unreachable must be one of {', '.join(UNREACHABLE_CHOICES)}, "
+                             f"got {self.unreachable!r}")
         if self.episode_length < 0:
             raise ValueError(f"ExplorationConfig.episode_length must be >= 0 (0: the env's), got {self.episode_length}")
         _positive("ExplorationConfig", subgoal_every=self.subgoal_every, n_candidates=self.n_candidates,

@@ -160,7 +160,10 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     ``proximity``: the candidate closest to it by ``proximity``; ``proximity_reachable``:
     the closest among those ``density`` says are reachable from ``state``). With
     ``config.skip_reached`` the reachable candidates exclude those already reached from
-    ``state`` (``already_reached`` on ``goal_index`` within ``success_threshold``)."""
+    ``state`` (``already_reached`` on ``goal_index`` within ``success_threshold``).
+    When none is reachable, ``config.unreachable`` says what follows: ``random`` (None),
+    ``goal`` (the goal itself) or ``proximity`` (the closest of the candidates not yet
+    reached, whatever the density says: HuGE's choice).""" 
     if strategy not in SUBGOAL_STRATEGIES:
         raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: {', '.join(SUBGOAL_STRATEGIES)}")
     if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
@@ -172,18 +175,25 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
         n += 1
     dist = proximity.distance(cand, goal)
     mask = None
+    unreached = np.ones(n, dtype=bool)
     if strategy == "proximity_reachable" and density is not None:
         mask = density.reachable(state, cand, density_threshold)
         if config.skip_reached:
             index = np.arange(len(state)) if goal_index is None else goal_index
-            mask = mask & ~already_reached(state, cand, index, success_threshold)
+            unreached = ~already_reached(state, cand, index, success_threshold)
+            mask = mask & unreached
         stats.candidates_seen += n
         stats.candidates_reachable += int(mask.sum())
     idx = sample_subgoal(dist, mask, config.temperature, rng)
-    if idx is None:
-        stats.no_reachable += 1
-        return None
-    return cand[idx]
+    if idx is not None:
+        return cand[idx]
+    stats.no_reachable += 1
+    if config.unreachable == "goal":
+        return goal
+    if config.unreachable == "proximity":
+        idx = sample_subgoal(dist, unreached, config.temperature, rng)
+        return None if idx is None else cand[idx]
+    return None
 
 
 def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,

@@ -219,6 +219,25 @@ def test_skip_reached_leaves_out_candidates_whose_goal_dims_are_already_reached(
     assert stats.no_reachable == 1 and stats.candidates_reachable == 0
 
 
+def test_what_gear_commands_when_nothing_is_reachable():
+    env = make_env("pusher")
+    env.reset(seed=0)
+    spec, state = env.spec_, env.state
+    cands = np.repeat(state[None], 40, axis=0)
+    cands[20:, 2] += 0.1  # half of them have the puck 10 cm along x
+    args = (_ConstDistance(), _NothingReachable(), 5.0)
+    for seed in range(10):
+        pick = choose_subgoal("proximity_reachable", state, env.forward_goal, cands, *args,
+                              ExplorationConfig(skip_reached=True, unreachable="proximity"), np.random.default_rng(seed),
+                              ExplorationStats(), spec.goal_index, spec.success_threshold)
+        assert pick[2] == pytest.approx(state[2] + 0.1)  # never one already reached
+    goal = choose_subgoal("proximity_reachable", state, env.forward_goal, cands, *args,
+                          ExplorationConfig(unreachable="goal"), np.random.default_rng(0), ExplorationStats())
+    assert np.array_equal(goal, env.forward_goal)
+    with pytest.raises(ValueError, match="unreachable must be one of random, goal, proximity, got 'wait'"):
+        ExplorationConfig(unreachable="wait")
+
+
 def test_exploration_alternates_goals_and_stops_trigger_random_steps():
     env = make_env("four_rooms")
     env.reset(seed=0)
