@@ -163,7 +163,7 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     ``state`` (``already_reached`` on ``goal_index`` within ``success_threshold``).
     When none is reachable, ``config.unreachable`` says what follows: ``random`` (None),
     ``goal`` (the goal itself) or ``proximity`` (the closest of the candidates not yet
-    reached, whatever the density says: HuGE's choice).""" 
+    reached, whatever the density says: HuGE's choice)."""
     if strategy not in SUBGOAL_STRATEGIES:
         raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: {', '.join(SUBGOAL_STRATEGIES)}")
     if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
