@@ -82,6 +82,11 @@ class PolicyConfig:
     collector's round), so a step taken towards the start before the robot turned
     round counts as a way to the goal it reached after. Measured on Four Rooms: worse
     with it (bench/RESULTS.md), so off.
+    relabel_min_gap: a relabelled pair whose goal (the env's goal dimensions of
+    next_state[t2]) lies within this of state[t1]'s is left out of the batch: its goal was
+    reached before the action, so any action would do (0: off, the default). On the
+    pusher (goals: the puck) most self-collected pairs move the hand and leave the puck
+    (bench/RESULTS.md, "Block Pusher: pairs that move the puck").
     state_jitter: each relabelled pair's state is moved by uniform noise of +-state_jitter
     (state units, every dimension) before the policy sees it, the action kept: on a grid
     world the stored states all lie on the grid of one step, while evaluation starts
@@ -121,6 +126,7 @@ class PolicyConfig:
     jitter_checked: bool = True
     jitter_blocked: bool = True
     jitter_slides: bool = False
+    relabel_min_gap: float = 0.0
 
     def __post_init__(self) -> None:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
@@ -128,6 +134,9 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.state_jitter must be a finite number >= 0 (state units), got {self.state_jitter!r}")
         if not self.blocked_weight >= 0.0:
             raise ValueError(f"PolicyConfig.blocked_weight must be >= 0, got {self.blocked_weight}")
+        if not (math.isfinite(self.relabel_min_gap) and self.relabel_min_gap >= 0):
+            raise ValueError(f"PolicyConfig.relabel_min_gap must be a finite number >= 0 (goal units), "
+                             f"got {self.relabel_min_gap!r}")
         if not 0.0 <= self.demo_fraction < 1.0:
             raise ValueError(f"PolicyConfig.demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 < self.relabel_discount <= 1.0:

@@ -130,8 +130,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                  blocked_actions: np.ndarray | None = None,
                  jitter_keeps: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
                  goes_nowhere: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 slid_moves: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
-                 ) -> dict[str, float]:
+                 slid_moves: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 goal_index: np.ndarray | None = None) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
     ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
@@ -151,11 +151,15 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     (``policy_jitter_nowhere``: their share of the batch); with ``slid_moves`` (states,
     actions, jittered states -> the action naming the move made from there, -1: none), a
     refused one it names an action for is trained there on that action instead
-    (``policy_jitter_slid``: their share of the batch)."""
+    (``policy_jitter_slid``: their share of the batch). With ``config.relabel_min_gap`` > 0
+    the pairs whose goal (``goal_index`` of next_states[t2], all dims when None) lies within
+    it of states[t1] are left out (``policy_pairs_reached``: their share; a batch made of
+    them alone is kept whole)."""
     ends = stream_ends(stream_ids)
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
-    erased, kept, nowhere_share, slid_share = [], [], [], []
+    erased, kept, nowhere_share, slid_share, reached = [], [], [], [], []
+    gap_dims = np.arange(states.shape[1]) if goal_index is None else np.asarray(goal_index)
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
     if use_blocked:
@@ -174,6 +178,11 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         if revisits is not None:
             t0, t1 = t1, erase_loops(t1, t2, revisits)
             erased.append(float((t1 != t0).mean()))
+        if config.relabel_min_gap > 0:
+            far = np.linalg.norm(next_states[t2][:, gap_dims] - states[t1][:, gap_dims], axis=1) >= config.relabel_min_gap
+            reached.append(1.0 - float(far.mean()))
+            if far.any():
+                t1, t2 = t1[far], t2[far]
         t1_t, t2_t = torch.as_tensor(t1), torch.as_tensor(t2)
         x = s_t[t1_t]
         y = a_t[t1_t]  # the actions trained on
@@ -232,6 +241,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     out = {"policy_loss": float(np.mean(losses[-k:])), "policy_accuracy": float(np.mean(accs[-k:]))}
     if erased:
         out["policy_loops_erased"] = float(np.mean(erased))  # share of the pairs whose t1 moved on
+    if reached:
+        out["policy_pairs_reached"] = float(np.mean(reached))
     if kept:
         out["policy_jitter_kept"] = float(np.mean(kept))
     if nowhere_share:

@@ -82,7 +82,7 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
-                         **jitter_hooks(c))
+                         goal_index=spec.goal_index, **jitter_hooks(c))
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))
     metrics["time_train_policy_s"] = time.perf_counter() - started

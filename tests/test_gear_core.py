@@ -127,6 +127,40 @@ def test_gcsl_policy_learns_a_deterministic_mapping():
     assert (pol.act(states[:200], next_states[:200], rng) == actions[:200]).mean() > 0.95
 
 
+def test_relabel_min_gap_leaves_out_pairs_whose_goal_was_already_reached():
+    """Pusher-like states (hand x, y, puck x, y), goals the puck: half the steps move the
+    hand alone (action 0), half push the puck 0.1 (action 1). With relabel_window 1 each
+    pair's goal is its own next state, so the hand-only pairs' goals were reached before
+    the action; with relabel_min_gap they are never trained on."""
+    rng = np.random.default_rng(0)
+    n = 1000
+    states = np.concatenate([rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(-0.2, 0.2, (n, 2))], 1)
+    actions = np.tile([0, 1], n // 2)
+    next_states = states.copy()
+    next_states[actions == 0, 0] += 0.04  # the hand moves, the puck stays
+    next_states[actions == 1, 2] += 0.1  # the puck is pushed
+    low, high = (-0.5, -0.5, -0.5, -0.5), (0.5, 0.5, 0.5, 0.5)
+    hand_only = actions == 0
+
+    def trained(gap):
+        cfg = PolicyConfig(network=NetworkConfig(hidden=(64, 64), fourier_scale=5), updates_per_round=200,
+                           batch_size=128, relabel_window=1, relabel_min_gap=gap, erase_loops=False, ema_decay=0.0,
+                           blocked_weight=0.0, state_jitter=0.0)
+        policy = GoalPolicy(low, high, 9, cfg, seed=0, goal_dims=(2, 3))
+        out = train_policy(policy, torch.optim.Adam(policy.parameters(), lr=3e-3), states, actions, next_states,
+                           np.arange(n), cfg, np.random.default_rng(1), goal_index=np.array([2, 3]))
+        said = policy.act(states[hand_only], next_states[hand_only], rng)
+        return out, float((said == 0).mean())
+
+    out, hand_said_0 = trained(0.05)
+    assert out["policy_pairs_reached"] == pytest.approx(0.5, abs=0.03)
+    assert hand_said_0 < 0.05  # action 0 was never a target
+    out, hand_said_0 = trained(0.0)
+    assert "policy_pairs_reached" not in out and hand_said_0 > 0.9
+    with pytest.raises(ValueError, match="relabel_min_gap must be a finite number >= 0.*got -0.1"):
+        PolicyConfig(relabel_min_gap=-0.1)
+
+
 # ---- sub-goal selection ---------------------------------------------------------------------
 def test_sample_subgoal_never_returns_an_unreachable_candidate():
     rng = np.random.default_rng(0)
