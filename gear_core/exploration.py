@@ -34,7 +34,7 @@ import numpy as np
 
 from gear_core.config import ExplorationConfig
 from gear_core.parts import SUBGOAL_STRATEGIES
-from gear_core.relabel import remove_stationary
+from gear_core.relabel import already_reached, remove_stationary
 from gear_core.subgoals import sample_subgoal
 
 
@@ -142,13 +142,6 @@ class _Recorder:
             else:
                 out[k] = np.asarray(v, dtype=np.int64)
         return out
-
-
-def already_reached(state: np.ndarray, candidates: np.ndarray, goal_index: np.ndarray, radius: float) -> np.ndarray:
-    """Mask of the candidates whose goal dimensions lie within ``radius`` of ``state``'s:
-    commanded, they would count as reached before the robot moved."""
-    gap = np.asarray(candidates, dtype=np.float64)[:, goal_index] - np.asarray(state, dtype=np.float64)[goal_index]
-    return np.linalg.norm(gap, axis=1) < radius
 
 
 def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidates: np.ndarray | None,

@@ -10,8 +10,8 @@ from torch import nn
 
 from gear_core.config import PolicyConfig
 from gear_core.networks import GoalConditionedMLP, as_tensor
-from gear_core.relabel import (erase_loops, mixed_hindsight_indices, next_revisits, relabel_batch, remove_stationary,
-                               stream_ends)
+from gear_core.relabel import (already_reached, erase_loops, mixed_hindsight_indices, next_revisits, relabel_batch,
+                               remove_stationary, stream_ends)
 
 
 class GoalPolicy(nn.Module):
@@ -179,7 +179,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
             t0, t1 = t1, erase_loops(t1, t2, revisits)
             erased.append(float((t1 != t0).mean()))
         if config.relabel_min_gap > 0:
-            far = np.linalg.norm(next_states[t2][:, gap_dims] - states[t1][:, gap_dims], axis=1) >= config.relabel_min_gap
+            far = ~already_reached(states[t1], next_states[t2], gap_dims, config.relabel_min_gap)
             reached.append(1.0 - float(far.mean()))
             if far.any():
                 t1, t2 = t1[far], t2[far]
