@@ -172,8 +172,7 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     if strategy == "proximity_reachable" and density is not None:
         mask = density.reachable(state, cand, density_threshold)
         if config.skip_reached:
-            index = np.arange(len(state)) if goal_index is None else goal_index
-            unreached = ~already_reached(state, cand, index, success_threshold)
+            unreached = ~already_reached(state, cand, goal_index, success_threshold)
             mask = mask & unreached
         stats.candidates_seen += n
         stats.candidates_reachable += int(mask.sum())
@@ -272,7 +271,7 @@ def explore(env, n_steps: int, strategy: str, policy: _Policy | None, proximity:
             if on_step is not None and steps % report_every == 0:
                 on_step(steps)
             history.append(s2)
-            if policy is not None and not is_random and np.linalg.norm((s2 - subgoal)[goal_index]) < spec.success_threshold:
+            if policy is not None and not is_random and already_reached(s2, subgoal, goal_index, spec.success_threshold):
                 stats.subgoals_reached += 1  # also where the sub-goal is the task goal, reached on this step
                 need_subgoal = True
             if info["is_success"]:

@@ -159,7 +159,6 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
     erased, kept, nowhere_share, slid_share, reached = [], [], [], [], []
-    gap_dims = np.arange(states.shape[1]) if goal_index is None else np.asarray(goal_index)
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
     if use_blocked:
@@ -179,7 +178,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
             t0, t1 = t1, erase_loops(t1, t2, revisits)
             erased.append(float((t1 != t0).mean()))
         if config.relabel_min_gap > 0:
-            far = ~already_reached(states[t1], next_states[t2], gap_dims, config.relabel_min_gap)
+            far = ~already_reached(states[t1], next_states[t2], goal_index, config.relabel_min_gap)
             reached.append(1.0 - float(far.mean()))
             if far.any():
                 t1, t2 = t1[far], t2[far]

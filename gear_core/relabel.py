@@ -113,8 +113,11 @@ def remove_stationary(states: np.ndarray, next_states: np.ndarray, tol: float = 
     return np.linalg.norm(np.asarray(next_states) - np.asarray(states), axis=-1) > tol
 
 
-def already_reached(states: np.ndarray, goals: np.ndarray, goal_index: np.ndarray, radius: float) -> np.ndarray:
-    """Mask of the goals whose goal dimensions lie within ``radius`` of the states' (one
-    state for all goals, or one per goal): a goal reached before any action is taken."""
-    gap = np.asarray(goals, dtype=np.float64)[..., goal_index] - np.asarray(states, dtype=np.float64)[..., goal_index]
+def already_reached(states: np.ndarray, goals: np.ndarray, goal_index: np.ndarray | None, radius: float) -> np.ndarray:
+    """Mask of the goals whose goal dimensions (``goal_index``; all when None) lie within
+    ``radius`` of the states' (one state for all goals, or one per goal): a goal reached
+    where the state is, before any further action."""
+    gap = np.asarray(goals, dtype=np.float64) - np.asarray(states, dtype=np.float64)
+    if goal_index is not None:
+        gap = gap[..., goal_index]
     return np.linalg.norm(gap, axis=-1) < radius
