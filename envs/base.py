@@ -62,6 +62,8 @@ class EnvSpec:
         leaves it to the env: ``random`` or ``ranked``.
     state_jitter: the policy's ``state_jitter`` when the config leaves it to the env
         (state units, every dimension; 0: none).
+    ema_decay: the policy's ``ema_decay`` (its acting average's decay per update) when
+        the config leaves it to the env.
     density_kind: the reachability model of ``gear`` when the config does not set
         ``density.kind`` (the paper: tabular, autoregressive on Kitchen; here also
         autoregressive on LoCoBot, where it was measured steadier).
@@ -91,6 +93,7 @@ class EnvSpec:
     labels_per_round: int = 100
     label_queries: str = "random"
     state_jitter: float = 0.0
+    ema_decay: float = 0.995
     density_kind: str = "tabular"
     oracles: tuple[str, ...] = field(default=())
 
@@ -116,6 +119,8 @@ class EnvSpec:
                                 ("direction_meanings", self.direction_meanings, 2)):
             if value and len(value) != n:
                 raise ValueError(f"EnvSpec {self.name!r}: {label} has {len(value)} entries, accepted: {n} (or none)")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"EnvSpec {self.name!r}: ema_decay must be in [0, 1), got {self.ema_decay!r}")
 
     def facts(self) -> dict:
         """What a stored state, action or direction of this env means, as plain JSON

@@ -89,6 +89,10 @@ LOCOBOT_SPEC = EnvSpec(
     labels_per_round=40,
     label_budget=1000,
     label_queries="ranked",
+    # the acting policy averages over more than a round here: with 0.999 seeds 0-2 reach 0.9
+    # at 23k / 21k / 23k and stay at or above 0.93 / 0.94 / 0.86 to 54k (100 episodes), where
+    # 0.995 dipped to 0.77 on seed 0 (bench/RESULTS.md, "A slower average for the acting policy")
+    ema_decay=0.999,
     forward_goal=(-2.25, 1.25, 0.5),
     backward_goal=(2.0, -1.0, 0.0),
     action_names=ACTION_NAMES,

@@ -57,8 +57,13 @@ class PolicyConfig:
     training round. grad_clip: max gradient norm. relabel_window: the farthest a
     relabelled goal lies after its step (in stored steps). ema_decay: the policy that
     acts (collects and is evaluated) is an exponential moving average of the trained
-    weights with this decay per update (0 acts with the trained weights): it smooths
-    GCSL's swings from one checkpoint to the next. relabel_discount: a relabelled
+    weights with this decay per update (0 acts with the trained weights; None, the
+    default: the env's ``ema_decay``, 0.999 on LoCoBot and 0.995 elsewhere). With
+    updates_per_round updates a round, decay**updates_per_round of the last round's
+    average is left after the next: 0.995**300 = 0.22, so 0.995 smooths the updates within
+    a round, and 0.999 (0.74 left) also the swings from one checkpoint to the next (on
+    LoCoBot it held seed 0's dip: bench/RESULTS.md, "A slower average for the acting
+    policy"; on Four Rooms it learned later). relabel_discount: a relabelled
     sample whose goal lies k steps ahead weighs relabel_discount**k (1 = plain GCSL):
     among the ways the data got from s to g, the quicker ones count more (the
     discounted relabelling weight of weighted GCSL, Yang et al. 2022). demo_fraction:
@@ -115,7 +120,7 @@ class PolicyConfig:
     updates_per_round: int = 300
     grad_clip: float = 5.0
     relabel_window: int = 150
-    ema_decay: float = 0.995
+    ema_decay: float | None = None
     relabel_discount: float = 0.97
     demo_fraction: float = 0.0
     blocked_weight: float = 1.0
@@ -141,8 +146,10 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.demo_fraction must be in [0, 1), got {self.demo_fraction}")
         if not 0.0 < self.relabel_discount <= 1.0:
             raise ValueError(f"PolicyConfig.relabel_discount must be in (0, 1], got {self.relabel_discount}")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"PolicyConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.ema_decay is not None and not (isinstance(self.ema_decay, (int, float))
+                                               and 0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"PolicyConfig.ema_decay must be a number in [0, 1) or None (the env's), "
+                             f"got {self.ema_decay!r}")
         _positive("PolicyConfig", lr=self.lr, batch_size=self.batch_size, grad_clip=self.grad_clip,
                   updates_per_round=self.updates_per_round, relabel_window=self.relabel_window,
                   blocked_batch_size=self.blocked_batch_size)
@@ -541,6 +548,10 @@ class RunConfig:
     def policy_state_jitter(self, env_state_jitter: float) -> float:
         """The policy's state jitter (``policy.state_jitter``; None: the env's)."""
         return env_state_jitter if self.policy.state_jitter is None else self.policy.state_jitter
+
+    def policy_ema_decay(self, env_ema_decay: float) -> float:
+        """The acting policy's moving-average decay (``policy.ema_decay``; None: the env's)."""
+        return env_ema_decay if self.policy.ema_decay is None else self.policy.ema_decay
 
     def labels_each_round(self, env_labels_per_round: int) -> int:
         """The comparisons the run asks a round without a ``label_schedule``."""

@@ -155,6 +155,9 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     the pairs whose goal (``goal_index`` of next_states[t2], all dims when None) lies within
     it of states[t1] are left out (``policy_pairs_reached``: their share; a batch made of
     them alone is kept whole)."""
+    if ema is not None and config.ema_decay is None:
+        raise ValueError("train_policy was given a moving average but config.ema_decay is None (the env's): "
+                         "resolve it first (RunConfig.policy_ema_decay), accepted: a number in [0, 1)")
     ends = stream_ends(stream_ids)
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None

@@ -65,7 +65,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
         policy = GoalPolicy(spec.low, spec.high, spec.n_actions, c.policy, ctx.seed_for("policy-init", 0),
                             **spec.network_layout)
     ema = None
-    if c.policy.ema_decay > 0:
+    ema_decay = c.policy_ema_decay(spec.ema_decay)
+    if ema_decay > 0:
         ema = copy.deepcopy(policy)
         if ck is not None and ck.get("ema") is not None:
             ema.load_state_dict(ck["ema"])
@@ -79,10 +80,11 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     if len(blocked):  # (without blocked steps, keep_blocked off, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows
-    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter))
+    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter), ema_decay=ema_decay)
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
                          goal_index=spec.goal_index, **jitter_hooks(c))
+    metrics["policy_ema_decay"] = float(ema_decay)  # the decay the acting average was updated with
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))
     metrics["time_train_policy_s"] = time.perf_counter() - started

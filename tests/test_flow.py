@@ -95,6 +95,7 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
     assert run.data.params["effective.exploration.episode_length"] == str(spec.episode_length) != "0"
     assert run.data.params["max_labels"] == "None" and run.data.params["effective.max_labels"] == "300"  # the env's
     assert run.data.params["effective.labels_per_round"] == "40"  # TINY's
+    assert run.data.params["policy.ema_decay"] == "None" and run.data.params["effective.policy.ema_decay"] == "0.995"
     assert run.data.params["env.success_threshold"] == str(spec.success_threshold)
     assert run.data.tags.get("mlflow.source.git.commit") == code_version()["git_commit"]
     assert run.data.tags["gear.package.torch"] == __import__("torch").__version__
@@ -365,6 +366,8 @@ def test_the_pipeline_runs_end_to_end_on_each_mujoco_env(prefect_harness, tmp_pa
     assert client.get_experiment(run.info.experiment_id).name == f"gear-{env_name}"
     assert [m.step for m in client.get_metric_history(run.info.run_id, "eval_success_rate")] == [150, 300]
     assert "proximity_heldout_accuracy" in run.data.metrics and "fraction_candidates_reachable" in run.data.metrics
+    # the acting average's decay the policy was trained with: the env's (0.999 on LoCoBot)
+    assert run.data.metrics["policy_ema_decay"] == (0.999 if env_name == "locobot" else 0.995)
     videos = [a.path for a in client.list_artifacts(run.info.run_id, "eval_videos")]
     assert len(videos) == 2
     shard = pd.read_parquet(os.path.join(str(tmp_path), f"runs/{env_name}-tiny/trajectories/shard-000001-c000.parquet"))

@@ -153,3 +153,36 @@ def test_a_locobot_run_stored_with_the_table_resumes_with_it_after_the_default_b
         replace(new, steps=54_000, density=replace(new.density, kind="tabular")).to_dict())))
     resumed = resumed_config(stored, new, "lb-s0", overridden=("steps",))
     assert resumed.density.kind == "tabular" and resumed.steps == 60_000
+
+
+def test_the_acting_average_s_decay_is_the_env_s_and_a_stored_run_keeps_its_own():
+    from dataclasses import replace
+
+    import torch
+
+    from envs import env_spec
+    from flows.gear_flow import resumed_config
+    from gear_core.config import PolicyConfig, RunConfig
+    from gear_core.policy import GoalPolicy, train_policy
+
+    assert env_spec("locobot").ema_decay == 0.999  # LoCoBot's since 2026-12-23
+    assert env_spec("four_rooms").ema_decay == env_spec("pusher").ema_decay == 0.995
+    new = build_config("locobot", "gear", "oracle", 60_000, 0, {})
+    assert new.policy.ema_decay is None and new.policy_ema_decay(env_spec("locobot").ema_decay) == 0.999
+    assert build_config("locobot", "gear", "oracle", 60_000, 0, {"policy.ema_decay": 0}).policy_ema_decay(0.999) == 0.0
+    # a run stored before the env chose (its config says 0.995) resumes with 0.995
+    stored = RunConfig.from_dict(json.loads(json.dumps(
+        replace(new, steps=54_000, policy=replace(new.policy, ema_decay=0.995)).to_dict())))
+    resumed = resumed_config(stored, new, "lb-s0", overridden=("steps",))
+    assert resumed.policy_ema_decay(env_spec("locobot").ema_decay) == 0.995 and resumed.steps == 60_000
+    for bad in (1.0, -0.1, "0.9"):
+        with pytest.raises(ValueError, match=r"ema_decay must be a number in \[0, 1\) or None"):
+            PolicyConfig(ema_decay=bad)
+    with pytest.raises(ValueError, match=r"--set policy.ema_decay=1.5 is not accepted"):
+        build_config("locobot", "gear", "oracle", 60_000, 0, {"policy.ema_decay": 1.5})
+    # gear_core does not guess the env's: a moving average with an unresolved decay is refused
+    policy = GoalPolicy(np.zeros(2), np.ones(2), 4, PolicyConfig(), 0)
+    states = np.random.default_rng(0).random((20, 2)).astype(np.float32)
+    with pytest.raises(ValueError, match="config.ema_decay is None"):
+        train_policy(policy, torch.optim.Adam(policy.parameters()), states, np.zeros(20, np.int64), states,
+                     np.zeros(20, np.int64), PolicyConfig(), np.random.default_rng(0), ema=policy)
