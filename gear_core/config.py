@@ -39,16 +39,25 @@ def _positive(owner: str, **values: float) -> None:
 class NetworkConfig:
     """hidden: widths of the MLP's hidden layers (the paper uses 400-600-600-300).
     fourier_scale: input width multiplier of the trainable Fourier features (40 in
-        the paper); 0 disables them."""
+        the paper); 0 disables them.
+    fourier_std: the standard deviation the Fourier features' weights start from, on inputs
+        normalised to [-1, 1] (None, the default: the paper's 0.5 / d for d inputs, 0.125
+        for a 2-D state and goal): the larger, the sharper the features a policy starts
+        with (a wall between two states 0.01 apart)."""
 
     hidden: tuple[int, ...] = (400, 600, 600, 300)
     fourier_scale: int = 40
+    fourier_std: float | None = None
 
     def __post_init__(self) -> None:
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"NetworkConfig.hidden must be positive widths, got {self.hidden!r}")
         if self.fourier_scale < 0:
             raise ValueError(f"NetworkConfig.fourier_scale must be >= 0, got {self.fourier_scale}")
+        if self.fourier_std is not None and not (isinstance(self.fourier_std, (int, float)) and not isinstance(
+                self.fourier_std, bool) and math.isfinite(self.fourier_std) and self.fourier_std > 0):
+            raise ValueError(f"NetworkConfig.fourier_std must be a finite number > 0 or None (the paper's 0.5 / d), "
+                             f"got {self.fourier_std!r}")
 
 
 @dataclass(frozen=True)
@@ -628,7 +637,8 @@ class RunConfig:
     @staticmethod
     def from_dict(d: dict) -> "RunConfig":
         def net(x):
-            return NetworkConfig(hidden=tuple(x["hidden"]), fourier_scale=x["fourier_scale"])
+            return NetworkConfig(hidden=tuple(x["hidden"]), fourier_scale=x["fourier_scale"],
+                                 fourier_std=x.get("fourier_std"))  # stored before it existed: the paper's
 
         d = dict(d)
         d.setdefault("oracle", LEGACY_ORACLES.get(d.get("env"), ""))  # stored before the choice: the old one

@@ -12,15 +12,16 @@ from gear_core.config import NetworkConfig
 
 
 class FourierFeatures(nn.Module):
-    """x (d) -> sin(pi (W x + b)) with W (scale*d x d) ~ N(0, (0.5/d)^2) trainable and
-    b ~ U(-1, 1): the paper's input encoding, which lets a small MLP represent the sharp
-    changes of a policy or distance near walls."""
+    """x (d) -> sin(pi (W x + b)) with W (scale*d x d) ~ N(0, std^2) trainable (std None:
+    the paper's 0.5/d) and b ~ U(-1, 1): the paper's input encoding, which lets a small MLP
+    represent the sharp changes of a policy or distance near walls."""
 
-    def __init__(self, in_dim: int, scale: int, generator: torch.Generator) -> None:
+    def __init__(self, in_dim: int, scale: int, generator: torch.Generator, std: float | None = None) -> None:
         super().__init__()
         self.linear = nn.Linear(in_dim, scale * in_dim)
         with torch.no_grad():
-            self.linear.weight.copy_(torch.randn(scale * in_dim, in_dim, generator=generator) * (0.5 / in_dim))
+            self.linear.weight.copy_(torch.randn(scale * in_dim, in_dim, generator=generator)
+                                     * (0.5 / in_dim if std is None else std))
             self.linear.bias.copy_(torch.rand(scale * in_dim, generator=generator) * 2 - 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -49,7 +50,7 @@ class GoalConditionedMLP(nn.Module):
         in_dim = sum(len(lin) + 2 * len(per) for lin, per in (self._state_cols, self._goal_cols))
         layers: list[nn.Module] = []
         if config.fourier_scale > 0:
-            layers.append(FourierFeatures(in_dim, config.fourier_scale, gen))
+            layers.append(FourierFeatures(in_dim, config.fourier_scale, gen, config.fourier_std))
             width = in_dim * config.fourier_scale
         else:
             width = in_dim

@@ -35,7 +35,7 @@ def _from_bytes(data: bytes) -> dict:
 
 def _net_dict(net: NetworkConfig, model: torch.nn.Module) -> dict:
     layout = model.model.layout  # the input layout the network was built with
-    return {"hidden": list(net.hidden), "fourier_scale": net.fourier_scale,
+    return {"hidden": list(net.hidden), "fourier_scale": net.fourier_scale, "fourier_std": net.fourier_std,
             "periodic_dims": list(layout["periodic_dims"]), "goal_dims": list(layout["goal_dims"])}
 
 

@@ -322,6 +322,26 @@ def test_config_roundtrips_through_a_dict():
     assert c.to_params()["policy.updates_per_round"] == "7"
 
 
+def test_fourier_features_start_from_the_paper_s_spread_or_the_one_asked_and_a_bad_one_is_refused():
+    spec = make_env("four_rooms").spec_
+
+    def first_weights(std):
+        net = NetworkConfig(hidden=(8,), fourier_scale=40, fourier_std=std)
+        policy = GoalPolicy(spec.low, spec.high, spec.n_actions, PolicyConfig(network=net), 0)
+        return next(m for m in policy.modules() if m.__class__.__name__ == "FourierFeatures").linear.weight
+
+    paper = first_weights(None)  # 160 x 4 weights: a 2-D state and a 2-D goal
+    assert paper.shape == (160, 4) and paper.std().item() == pytest.approx(0.5 / 4, rel=0.15)
+    assert first_weights(2.0).std().item() == pytest.approx(2.0, rel=0.15)
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match=f"NetworkConfig.fourier_std must be a finite number > 0 or None .*got {bad!r}"):
+            NetworkConfig(fourier_std=bad)
+    stored = RunConfig(policy=PolicyConfig(network=NetworkConfig(fourier_std=2.0))).to_dict()
+    assert RunConfig.from_dict(stored).policy.network.fourier_std == 2.0
+    del stored["policy"]["network"]["fourier_std"]  # a run stored before the field: the paper's spread
+    assert RunConfig.from_dict(stored).policy.network.fourier_std is None
+
+
 def test_relabel_loss_weighs_quicker_paths_more():
     logits = torch.log(torch.tensor([[0.5, 0.5], [0.9, 0.1]]))
     actions = torch.tensor([0, 1])
