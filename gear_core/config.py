@@ -297,7 +297,14 @@ class ExplorationConfig:
         (bench/RESULTS.md, "Block Pusher: sub-goals that move the puck").
     unreachable: what gear commands when no candidate is reachable: ``random`` (H random
         actions, the GEAR code's way; the default), ``goal`` (the episode's goal itself,
-        as GCSL) or ``proximity`` (the closest candidate not yet reached, as HuGE)."""
+        as GCSL) or ``proximity`` (the closest candidate not yet reached, as HuGE).
+    goal_when_reachable: gear commands the episode's goal itself whenever the density says
+        it is reachable from where the robot is, before any candidate is drawn: the
+        reachable state closest to the goal is the goal (distance 0), whatever the learned
+        proximity says of it. Off by default: the learned proximity ranks the goal like any
+        candidate (with ``goal_as_candidate``) or not at all; on Four Rooms seed 1 the backward
+        episodes kept commanding (0.40, -0.30), 0.1 from the start, and stalled there (bench/RESULTS.md, "Four Rooms: the sub-goal trap at
+        the start")."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
@@ -312,6 +319,7 @@ class ExplorationConfig:
     keep_blocked: bool = True
     skip_reached: bool = False
     unreachable: str = "random"
+    goal_when_reachable: bool = False
 
     def __post_init__(self) -> None:
         if self.unreachable not in UNREACHABLE_CHOICES:

@@ -151,7 +151,8 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     """The sub-goal to command, or None for random exploration. ``strategy``: a sub-goal
     strategy of ``gear_core.parts.SUBGOAL_STRATEGIES`` (``task_goal``: the goal itself;
     ``proximity``: the candidate closest to it by ``proximity``; ``proximity_reachable``:
-    the closest among those ``density`` says are reachable from ``state``). With
+    the closest among those ``density`` says are reachable from ``state``; with
+    ``config.goal_when_reachable`` the goal itself where ``density`` says it is). With
     ``config.skip_reached`` the reachable candidates exclude those already reached from
     ``state`` (``already_reached`` on ``goal_index`` within ``success_threshold``).
     When none is reachable, ``config.unreachable`` says what follows: ``random`` (None),
@@ -161,6 +162,9 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
         raise ValueError(f"unknown sub-goal strategy {strategy!r}; accepted: {', '.join(SUBGOAL_STRATEGIES)}")
     if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
         return goal
+    if (strategy == "proximity_reachable" and density is not None and config.goal_when_reachable
+            and density.reachable(state, np.asarray(goal, dtype=np.float64)[None], density_threshold)[0]):
+        return goal  # the closest reachable state to the goal: the goal itself
     n = min(config.n_candidates, len(candidates))
     cand = candidates[rng.integers(0, len(candidates), size=n)]
     if strategy == "proximity_reachable" and config.goal_as_candidate:

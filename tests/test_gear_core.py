@@ -253,6 +253,41 @@ def test_skip_reached_leaves_out_candidates_whose_goal_dims_are_already_reached(
     assert stats.no_reachable == 1 and stats.candidates_reachable == 0
 
 
+def test_goal_when_reachable_commands_the_goal_the_density_reaches_whatever_the_proximity_says():
+    """Four Rooms seed 1's trap: the backward episodes kept commanding (0.40, -0.30), a
+    state 0.1 from the start, and stalled there. With goal_when_reachable a goal the
+    density reaches from the robot's cell is commanded itself; from a cell it never saw
+    reach the goal the candidates decide, as before."""
+    spec = make_env("four_rooms").spec_
+    goal = np.array(spec.backward_goal)
+    trap = np.array([0.40, -0.30])
+
+    class _TrapFirst:  # a learned ranking that puts the trap closest to the goal
+        def distance(self, states, goals):
+            return np.where(np.all(np.isclose(np.atleast_2d(states), trap), axis=1), 0.0, 5.0)
+
+    density = TabularDensity(spec.low, spec.high, spec.density_bins)
+    walk = np.array([[0.40, -0.30], [0.40, -0.30], [0.40, -0.35], [0.40, -0.40]])  # held, then S, S: to the goal
+    assert density.add_streams(walk[:-1], walk[1:], np.zeros(3, dtype=int), window=5) == 6
+    cands = np.vstack([np.tile(trap, (20, 1)), [[0.45, -0.35], [0.35, -0.35]]])
+    on, off = ExplorationConfig(goal_when_reachable=True), ExplorationConfig()
+    assert density.reachable(trap, goal[None], 1.0)[0]
+    for seed in range(5):
+        args = ("proximity_reachable", trap, goal, cands, _TrapFirst(), density, 1.0)
+        assert np.array_equal(choose_subgoal(*args, on, np.random.default_rng(seed), ExplorationStats()), goal)
+        assert np.array_equal(choose_subgoal(*args, off, np.random.default_rng(seed), ExplorationStats()), trap)
+    far = np.array([-0.4, 0.4])
+    density.add_streams(far[None], trap[None], np.ones(1, dtype=int), window=1)  # seen to reach the trap only
+    assert density.reachable(far, trap[None], 1.0)[0] and not density.reachable(far, goal[None], 1.0)[0]
+    assert np.array_equal(choose_subgoal("proximity_reachable", far, goal, cands, _TrapFirst(), density, 1.0,
+                                         on, np.random.default_rng(0), ExplorationStats()), trap)
+    # a stored config without the field reads back with it off
+    stored = RunConfig(exploration=on).to_dict()
+    assert RunConfig.from_dict(stored).exploration.goal_when_reachable is True
+    del stored["exploration"]["goal_when_reachable"]
+    assert RunConfig.from_dict(stored).exploration.goal_when_reachable is False
+
+
 def test_what_gear_commands_when_nothing_is_reachable():
     env = make_env("pusher")
     env.reset(seed=0)
