@@ -64,6 +64,8 @@ class EnvSpec:
         (state units, every dimension; 0: none).
     ema_decay: the policy's ``ema_decay`` (its acting average's decay per update) when
         the config leaves it to the env.
+    goal_when_reachable: gear's ``exploration.goal_when_reachable`` (the goal itself is
+        commanded where the density reaches it) when the config leaves it to the env.
     density_kind: the reachability model of ``gear`` when the config does not set
         ``density.kind`` (the paper: tabular, autoregressive on Kitchen; here also
         autoregressive on LoCoBot, where it was measured steadier).
@@ -94,6 +96,7 @@ class EnvSpec:
     label_queries: str = "random"
     state_jitter: float = 0.0
     ema_decay: float = 0.995
+    goal_when_reachable: bool = False
     density_kind: str = "tabular"
     oracles: tuple[str, ...] = field(default=())
 

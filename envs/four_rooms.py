@@ -93,6 +93,10 @@ FOUR_ROOMS_SPEC = EnvSpec(
     # evaluation starts from rho_0's noise off it: the policy trains on states moved by up
     # to a step (bench/RESULTS.md, "Four Rooms v1": the late decline)
     state_jitter=0.05,
+    # seed 1's backward episodes kept commanding a state 0.1 from the start and stalled there;
+    # with the goal itself commanded where the density reaches it seeds 0-2 reach 0.9 at
+    # 16k / 11k / 16k and stay at or above 0.95 (bench/RESULTS.md, "the sub-goal trap")
+    goal_when_reachable=True,
 )
 RHO0_NOISE = 0.02
 

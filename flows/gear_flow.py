@@ -239,6 +239,8 @@ def effective_params(config: RunConfig) -> dict[str, str]:
         "effective.label_queries": config.queries(spec.label_queries),
         "effective.policy.state_jitter": str(config.policy_state_jitter(spec.state_jitter)),
         "effective.policy.ema_decay": str(config.policy_ema_decay(spec.ema_decay)),
+        "effective.exploration.goal_when_reachable": str(config.exploration_for(spec.goal_when_reachable)
+                                                         .goal_when_reachable),
         "effective.oracle": config.oracle or (spec.oracles[0] if spec.oracles else "the env's"),
         "env.state_dim": str(spec.state_dim), "env.n_actions": str(spec.n_actions),
         "env.eval_horizon": str(spec.eval_horizon), "env.success_threshold": str(spec.success_threshold),

@@ -301,9 +301,10 @@ class ExplorationConfig:
     goal_when_reachable: gear commands the episode's goal itself whenever the density says
         it is reachable from where the robot is, before any candidate is drawn: the
         reachable state closest to the goal is the goal (distance 0), whatever the learned
-        proximity says of it. Off by default: the learned proximity ranks the goal like any
-        candidate (with ``goal_as_candidate``) or not at all; on Four Rooms seed 1 the backward
-        episodes kept commanding (0.40, -0.30), 0.1 from the start, and stalled there (bench/RESULTS.md, "Four Rooms: the sub-goal trap at
+        proximity says of it. None, the default: the env's (on for Four Rooms, off
+        elsewhere, where it is not measured yet); off, the learned proximity ranks the goal
+        like any candidate (with ``goal_as_candidate``) or not at all. On Four Rooms seed 1 the
+        backward episodes kept commanding (0.40, -0.30), 0.1 from the start, and stalled there (bench/RESULTS.md, "Four Rooms: the sub-goal trap at
         the start")."""
 
     subgoal_every: int = 5
@@ -319,9 +320,12 @@ class ExplorationConfig:
     keep_blocked: bool = True
     skip_reached: bool = False
     unreachable: str = "random"
-    goal_when_reachable: bool = False
+    goal_when_reachable: bool | None = None
 
     def __post_init__(self) -> None:
+        if self.goal_when_reachable is not None and not isinstance(self.goal_when_reachable, bool):
+            raise ValueError(f"ExplorationConfig.goal_when_reachable must be true, false or None (the env's), "
+                             f"got {self.goal_when_reachable!r}")
         if self.unreachable not in UNREACHABLE_CHOICES:
             raise ValueError(f"ExplorationConfig.unreachable must be one of {', '.join(UNREACHABLE_CHOICES)}, "
                              f"got {self.unreachable!r}")
@@ -398,7 +402,7 @@ LEGACY_VALUES: dict[str, dict] = {
     "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False,
                "state_jitter": 0.0, "jitter_checked": False,
                "jitter_blocked": False, "jitter_slides": False},
-    "exploration": {"keep_blocked": False},
+    "exploration": {"keep_blocked": False, "goal_when_reachable": False},
 }
 # The oracle a run stored before ``RunConfig.oracle`` existed used, by env (others: the
 # env's only one).
@@ -565,6 +569,13 @@ class RunConfig:
     def policy_state_jitter(self, env_state_jitter: float) -> float:
         """The policy's state jitter (``policy.state_jitter``; None: the env's)."""
         return env_state_jitter if self.policy.state_jitter is None else self.policy.state_jitter
+
+    def exploration_for(self, env_goal_when_reachable: bool) -> "ExplorationConfig":
+        """The exploration config with the env's choices filled in where it leaves them
+        (``goal_when_reachable`` None: the env's)."""
+        if self.exploration.goal_when_reachable is not None:
+            return self.exploration
+        return replace(self.exploration, goal_when_reachable=bool(env_goal_when_reachable))
 
     def policy_ema_decay(self, env_ema_decay: float) -> float:
         """The acting policy's moving-average decay (``policy.ema_decay``; None: the env's)."""

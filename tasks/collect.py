@@ -106,7 +106,8 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
                                     on_step=progress)
     else:
         out, carry, stats = explore(env, n, c.subgoal_strategy, policy, proximity, density, c.density.threshold,
-                                    candidates, c.exploration, rng, carry, on_step=progress)
+                                    candidates, c.exploration_for(spec.goal_when_reachable), rng, carry,
+                                    on_step=progress)
     if demo is not None:
         out = {k: np.concatenate([demo[k], out[k]]) for k in out}
     seconds = time.perf_counter() - started

@@ -270,7 +270,7 @@ def test_goal_when_reachable_commands_the_goal_the_density_reaches_whatever_the_
     walk = np.array([[0.40, -0.30], [0.40, -0.30], [0.40, -0.35], [0.40, -0.40]])  # held, then S, S: to the goal
     assert density.add_streams(walk[:-1], walk[1:], np.zeros(3, dtype=int), window=5) == 6
     cands = np.vstack([np.tile(trap, (20, 1)), [[0.45, -0.35], [0.35, -0.35]]])
-    on, off = ExplorationConfig(goal_when_reachable=True), ExplorationConfig()
+    on, off = ExplorationConfig(goal_when_reachable=True), ExplorationConfig(goal_when_reachable=False)
     assert density.reachable(trap, goal[None], 1.0)[0]
     for seed in range(5):
         args = ("proximity_reachable", trap, goal, cands, _TrapFirst(), density, 1.0)
@@ -281,11 +281,18 @@ def test_goal_when_reachable_commands_the_goal_the_density_reaches_whatever_the_
     assert density.reachable(far, trap[None], 1.0)[0] and not density.reachable(far, goal[None], 1.0)[0]
     assert np.array_equal(choose_subgoal("proximity_reachable", far, goal, cands, _TrapFirst(), density, 1.0,
                                          on, np.random.default_rng(0), ExplorationStats()), trap)
-    # a stored config without the field reads back with it off
+    # the env's choice where the config leaves it (on for Four Rooms, off elsewhere), and a
+    # config stored before the field reads back with it off (what the run did then)
+    assert ExplorationConfig().goal_when_reachable is None
+    assert RunConfig(env="four_rooms").exploration_for(spec.goal_when_reachable).goal_when_reachable is True
+    assert RunConfig(env="pusher").exploration_for(make_env("pusher").spec_.goal_when_reachable).goal_when_reachable is False
+    assert RunConfig(exploration=off).exploration_for(True).goal_when_reachable is False
     stored = RunConfig(exploration=on).to_dict()
     assert RunConfig.from_dict(stored).exploration.goal_when_reachable is True
     del stored["exploration"]["goal_when_reachable"]
     assert RunConfig.from_dict(stored).exploration.goal_when_reachable is False
+    with pytest.raises(ValueError, match="goal_when_reachable must be true, false or None .*got 'yes'"):
+        ExplorationConfig(goal_when_reachable="yes")
 
 
 def test_what_gear_commands_when_nothing_is_reachable():
