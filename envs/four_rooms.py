@@ -95,7 +95,7 @@ FOUR_ROOMS_SPEC = EnvSpec(
     state_jitter=0.05,
     # seed 1's backward episodes kept commanding a state 0.1 from the start and stalled there;
     # with the goal itself commanded where the density reaches it seeds 0-2 reach 0.9 at
-    # 16k / 11k / 16k and stay at or above 0.95 (bench/RESULTS.md, "the sub-goal trap")
+    # 16k / 11k / 16k and stay at or above 0.96 (bench/RESULTS.md, "the sub-goal trap")
     goal_when_reachable=True,
 )
 RHO0_NOISE = 0.02

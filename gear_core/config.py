@@ -279,8 +279,9 @@ class ExplorationConfig:
     temperature of the sub-goal choice over -d_phi. action_temperature: sampling
     temperature of the policy during collection (0 = greedy). epsilon: probability
     of a uniformly random action during collection. goal_as_candidate: gear also
-    offers the episode's goal itself as a candidate, so it is commanded directly
-    whenever the density says it is reachable from where the robot is.
+    offers the episode's goal itself as a candidate, drawn by its learned distance like
+    the others when the density says it is reachable (``goal_when_reachable`` commands it
+    outright).
     episode_length: steps one goal is commanded before it flips; 0 takes the env's.
     cut_stalled: after a stop, the ``stop_window - 1`` steps that led to it are not
         stored (the GEAR code's cut).
