@@ -304,9 +304,10 @@ class ExplorationConfig:
         reachable state closest to the goal is the goal (distance 0), whatever the learned
         proximity says of it. None, the default: the env's (on for Four Rooms, off
         elsewhere, where it is not measured yet); off, the learned proximity ranks the goal
-        like any candidate (with ``goal_as_candidate``) or not at all. On Four Rooms seed 1 the
-        backward episodes kept commanding (0.40, -0.30), 0.1 from the start, and stalled there (bench/RESULTS.md, "Four Rooms: the sub-goal trap at
-        the start")."""
+        like any candidate (with ``goal_as_candidate``) or not at all; a caller of
+        ``choose_subgoal`` passes it resolved (``RunConfig.exploration_for``). On Four Rooms
+        seed 1 the backward episodes kept commanding (0.40, -0.30), 0.1 from the start, and
+        stalled there (bench/RESULTS.md, "Four Rooms: the sub-goal trap at the start")."""
 
     subgoal_every: int = 5
     n_candidates: int = 1000
