@@ -163,7 +163,7 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     if strategy == "task_goal" or proximity is None or candidates is None or len(candidates) == 0:
         return goal
     if (strategy == "proximity_reachable" and density is not None and config.goal_when_reachable
-            and density.reachable(state, np.asarray(goal, dtype=np.float64)[None], density_threshold)[0]):
+            and density.reachable(state, np.atleast_2d(goal), density_threshold)[0]):
         return goal  # the closest reachable state to the goal: the goal itself
     n = min(config.n_candidates, len(candidates))
     cand = candidates[rng.integers(0, len(candidates), size=n)]

@@ -13,7 +13,7 @@ from gear_core.policy import GoalPolicy, ema_update, relabel_loss, train_policy
 from gear_core.proximity import ProximityModel, bradley_terry_loss, bradley_terry_prob, train_proximity
 from gear_core.relabel import episode_streams, hindsight_indices, mixed_hindsight_indices, relabel_batch, remove_stationary, stream_ends
 from gear_core.subgoals import sample_subgoal
-from envs import make_env
+from envs import env_spec, make_env
 
 
 # ---- Bradley-Terry --------------------------------------------------------------------
@@ -258,7 +258,7 @@ def test_goal_when_reachable_commands_the_goal_the_density_reaches_whatever_the_
     state 0.1 from the start, and stalled there. With goal_when_reachable a goal the
     density reaches from the robot's cell is commanded itself; from a cell it never saw
     reach the goal the candidates decide, as before."""
-    spec = make_env("four_rooms").spec_
+    spec = env_spec("four_rooms")
     goal = np.array(spec.backward_goal)
     trap = np.array([0.40, -0.30])
 
@@ -285,7 +285,7 @@ def test_goal_when_reachable_commands_the_goal_the_density_reaches_whatever_the_
     # config stored before the field reads back with it off (what the run did then)
     assert ExplorationConfig().goal_when_reachable is None
     assert RunConfig(env="four_rooms").exploration_for(spec.goal_when_reachable).goal_when_reachable is True
-    assert RunConfig(env="pusher").exploration_for(make_env("pusher").spec_.goal_when_reachable).goal_when_reachable is False
+    assert RunConfig(env="pusher").exploration_for(env_spec("pusher").goal_when_reachable).goal_when_reachable is False
     assert RunConfig(exploration=off).exploration_for(True).goal_when_reachable is False
     stored = RunConfig(exploration=on).to_dict()
     assert RunConfig.from_dict(stored).exploration.goal_when_reachable is True
