@@ -18,13 +18,16 @@ def _cross(ax, ay, bx, by):
     return ax * by - ay * bx
 
 
-def segments_block(p: np.ndarray, q: np.ndarray, walls: np.ndarray, touching: bool = False) -> np.ndarray:
+def segments_block(p: np.ndarray, q: np.ndarray, walls: np.ndarray, touching: bool = False,
+                   closed_ends: bool = False) -> np.ndarray:
     """For each segment p[i]->q[i], whether it crosses any wall.
 
     With ``touching=False`` (paths), a segment that only touches a wall at a point
     (passes a door corner) is not blocked. With ``touching=True`` (robot moves), ending
-    on a wall or touching it in its interior also blocks, passing exactly through a
-    wall endpoint does not.
+    on a wall or touching it in its interior also blocks; passing exactly through a
+    wall endpoint does not, unless ``closed_ends`` (a wall's ends are part of it: a move
+    that touches or ends on one is blocked too). A move may always start on a wall it
+    leaves.
     """
     p = np.asarray(p, dtype=np.float64).reshape(-1, 1, 2)
     q = np.asarray(q, dtype=np.float64).reshape(-1, 1, 2)
@@ -40,8 +43,9 @@ def segments_block(p: np.ndarray, q: np.ndarray, walls: np.ndarray, touching: bo
     nonparallel = np.abs(denom) > _EPS
     if touching:
         # the move may start on a wall line it leaves, but may not reach or cross one;
-        # passing a wall's endpoint (u in {0, 1}) is allowed
-        hit = nonparallel & (t > _EPS) & (t <= 1 + _EPS) & (u > _EPS) & (u < 1 - _EPS)
+        # passing a wall's endpoint (u in {0, 1}) is allowed unless the ends are closed
+        on_wall = ((u >= -_EPS) & (u <= 1 + _EPS)) if closed_ends else ((u > _EPS) & (u < 1 - _EPS))
+        hit = nonparallel & (t > _EPS) & (t <= 1 + _EPS) & on_wall
     else:
         hit = nonparallel & (t > _EPS) & (t < 1 - _EPS) & (u > _EPS) & (u < 1 - _EPS)
     # collinear overlap of positive length blocks as well
@@ -54,6 +58,8 @@ def segments_block(p: np.ndarray, q: np.ndarray, walls: np.ndarray, touching: bo
         lo = np.maximum(np.minimum(t0, t1), 0.0)
         hi = np.minimum(np.maximum(t0, t1), 1.0)
         overlap = (hi - lo) * np.sqrt(ss) > _EPS
+        if touching and closed_ends:  # along the wall's line onto its end
+            overlap = overlap | ((t1 >= -_EPS) & (t1 <= 1 + _EPS))
         hit = hit | (collinear & overlap)
     return hit.any(axis=1)
 

@@ -161,3 +161,34 @@ def test_four_rooms_is_registered_when_the_mujoco_envs_were_imported_first():
                          env=dict(os.environ, MUJOCO_GL="egl"))
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().split(",") == ["four_rooms", "kitchen", "locobot", "pusher"]
+
+
+def _point_segment_distance(points: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    d = q - p
+    t = np.clip(((points - p) @ d) / max(float(d @ d), 1e-18), 0.0, 1.0)
+    return np.linalg.norm(points - (p + t[:, None] * d), axis=1)
+
+
+def test_v2_closes_the_walls_ends_and_v1_keeps_them_open():
+    """v2 (what ``gear run`` makes): a move that touches a wall's end is blocked (the door
+    corner (-0.4, 0): N from below it stays); v1 passed through. A random walk on v2, from
+    the grid where the collection lives, never touches a wall's end."""
+    import gymnasium
+
+    import envs
+
+    v1, v2 = gymnasium.make("gear/FourRooms-v1").unwrapped, gymnasium.make("gear/FourRooms-v2").unwrapped
+    for env, after in ((v1, [-0.4, 0.0]), (v2, [-0.4, -0.05]), (envs.make_env("four_rooms"), [-0.4, -0.05])):
+        env.reset(seed=0, options={"state": np.array([-0.4, -0.05])})
+        env.step(3)  # N
+        assert env.state == pytest.approx(after)
+    ends = np.unique(np.concatenate([WALLS[:, :2], WALLS[:, 2:]]), axis=0)
+    rng = np.random.default_rng(0)
+    v2.reset(seed=0, options={"state": np.array([0.4, -0.4])})
+    touched, moved = 0, 0
+    for a in rng.integers(1, 9, 6000):
+        before = v2.state.copy()
+        v2.step(int(a))
+        moved += bool(np.any(v2.state != before))
+        touched += bool((_point_segment_distance(ends, before, v2.state.copy()) < 1e-9).any())
+    assert touched == 0 and moved > 4000
