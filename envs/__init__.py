@@ -92,7 +92,7 @@ def _load_builtin() -> None:
 # gear name -> (Gymnasium id, entry point, episode length: the env's own spec_.episode_length,
 # written here so that registering imports no simulator; a test keeps the two equal)
 GYMNASIUM_IDS: dict[str, tuple[str, str, int]] = {
-    "four_rooms": ("gear/FourRooms-v2", "envs.four_rooms:FourRoomsEnv", 100),
+    "four_rooms": ("gear/FourRooms-v1", "envs.four_rooms:FourRoomsEnv", 100),
     "locobot": ("gear/LoCoBot-v0", "envs.locobot:LocobotEnv", 40),
     "pusher": ("gear/BlockPusher-v0", "envs.pusher:PusherEnv", 75),
     "kitchen": ("gear/Kitchen-v1", "envs.kitchen:KitchenEnv", 100),
@@ -109,15 +109,16 @@ def _register_gymnasium_ids() -> None:
             continue
         if gym_id not in gymnasium.registry:
             gymnasium.register(id=gym_id, entry_point=entry_point, max_episode_steps=steps)
-    # v1: Four Rooms before the walls' ends were closed (a move could pass exactly through
-    # a door's corner); v0: before its walls were sealed at the arena's edge as well (a
-    # gap at each end that meets the edge); kept to reproduce data stored then
-    if "gear/FourRooms-v1" not in gymnasium.registry:
-        gymnasium.register(id="gear/FourRooms-v1", entry_point="envs.four_rooms:FourRoomsEnv",
-                           max_episode_steps=100, kwargs={"open_ends": True})
+    # v0: Four Rooms before its walls were sealed at the arena's edge (a gap at each
+    # end that meets the edge); kept to reproduce data stored then
     if "gear/FourRooms-v0" not in gymnasium.registry:
         gymnasium.register(id="gear/FourRooms-v0", entry_point="envs.four_rooms:FourRoomsEnv",
                            max_episode_steps=100, kwargs={"edge_gaps": True})
+    # Four Rooms with its walls' ends closed (a move touching a door's corner is blocked):
+    # measured, not gear's Four Rooms (bench/RESULTS.md, "Four Rooms with closed wall ends")
+    if "gear/FourRoomsClosedEnds-v0" not in gymnasium.registry:
+        gymnasium.register(id="gear/FourRoomsClosedEnds-v0", entry_point="envs.four_rooms:FourRoomsEnv",
+                           max_episode_steps=100, kwargs={"closed_ends": True})
     # v0: Kitchen without the door stop (the asset's range: the door could swing out of reach)
     if "gear/Kitchen-v1" in gymnasium.registry and "gear/Kitchen-v0" not in gymnasium.registry:
         gymnasium.register(id="gear/Kitchen-v0", entry_point="envs.kitchen:KitchenEnv",

@@ -15,14 +15,14 @@ uniform noise of +-0.02 per axis. Success: Euclidean distance < 0.05. A move tha
 would cross a wall slides along it (the blocked axis is dropped); a move out of the
 arena is clipped to its edge.
 
-Versions (Gymnasium ids; ``gear run`` uses the newest): v2 (2026-12-24) closes the
-walls' ends: a move that touches or ends on a wall's end is blocked like one into the
-wall, as it would be for a robot of any size. Before it (v1) a move could pass exactly
-through a door's corner; the collection lives on the 0.05 grid, where the rows and
-columns through the doors' corners do that, while evaluation starts off the grid
-(rho_0's noise) and never can, so the way through a door the policy learned was a move
-that slid along the wall from where it was evaluated (bench/RESULTS.md, "Four Rooms
-v2"). v0 (before 2026-12-16) also left a gap where a wall meets the arena's edge.
+Closed ends (``FourRoomsEnv(closed_ends=True)``, ``gear/FourRoomsClosedEnds-v0``; measured,
+not what ``gear run`` uses): a wall's ends are part of it, a move that touches one is blocked
+like one into the wall. Here a move may pass exactly through a door's corner, which the
+collection, on the 0.05 grid, does on most of its ways through a door, while evaluation
+starts off the grid (rho_0's noise) and never can. Closing the ends made the argmax policy
+better on the seeds that learned and the collection worse at leaving a room (two of six
+seeds never reached the task goal in 30k steps; bench/RESULTS.md, "Four Rooms with closed
+wall ends").
 """
 
 from __future__ import annotations
@@ -114,16 +114,16 @@ class FourRoomsEnv(GoalEnv):
     spec_ = FOUR_ROOMS_SPEC
 
     def __init__(self, render_mode: str | None = "rgb_array", edge_gaps: bool = False,
-                 open_ends: bool = False) -> None:
-        """``open_ends``: a move may pass exactly through a wall's end (``gear/FourRooms-v1``);
-        ``edge_gaps`` as well: the walls not sealed at the arena's edge either
-        (``gear/FourRooms-v0``). Both kept so that data stored then can be reproduced; the
-        policy's jitter checks (``jitter_keeps``, ``goes_nowhere``, ``slid_moves``) follow
-        v2's walls whichever version runs."""
+                 closed_ends: bool = False) -> None:
+        """``edge_gaps``: the dynamics before the walls were sealed at the arena's edge
+        (``gear/FourRooms-v0``; kept so that data stored then can be reproduced).
+        ``closed_ends``: a move that touches a wall's end is blocked (the module's
+        docstring); the policy's jitter checks (``jitter_keeps``, ``goes_nowhere``,
+        ``slid_moves``) follow the default walls either way."""
         super().__init__(render_mode=render_mode)
         self._pos = self.backward_goal.copy()
         self._walls = WALLS if edge_gaps else BLOCKING_WALLS
-        self._closed_ends = not (open_ends or edge_gaps)
+        self._closed_ends = closed_ends
         self._corners = free_corners(WALLS, BOUND)
         self._corner_dist = pairwise_corner_distances(self._corners, self._walls)
 
@@ -172,9 +172,9 @@ class FourRoomsEnv(GoalEnv):
 
 
 def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS,
-         closed_ends: bool = True) -> np.ndarray:
+         closed_ends: bool = False) -> np.ndarray:
     """One step with wall sliding: try the full move, else each axis alone, else stay.
-    ``closed_ends``: a move touching a wall's end is blocked (v2; False: v1's rule)."""
+    ``closed_ends``: a move touching a wall's end is blocked too (``FourRoomsEnv(closed_ends=True)``)."""
     for d in (delta, np.array([delta[0], 0.0]), np.array([0.0, delta[1]])):
         if not d.any():
             continue
@@ -185,7 +185,7 @@ def move(pos: np.ndarray, delta: np.ndarray, walls: np.ndarray = BLOCKING_WALLS,
 
 
 def moves(pos: np.ndarray, deltas: np.ndarray, walls: np.ndarray = BLOCKING_WALLS,
-          closed_ends: bool = True) -> np.ndarray:
+          closed_ends: bool = False) -> np.ndarray:
     """``move`` for many positions at once: row i moves ``pos[i]`` by ``deltas[i]``."""
     pos, deltas = np.atleast_2d(np.asarray(pos, dtype=np.float64)), np.atleast_2d(np.asarray(deltas, dtype=np.float64))
     out = pos.copy()
@@ -209,7 +209,7 @@ def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) 
     another, is not trained on as if it were the stored one)."""
     states, jittered = np.atleast_2d(states), np.atleast_2d(jittered)
     deltas = ACTION_DELTAS[np.asarray(actions, dtype=np.int64)]
-    same_side = ~segments_block(states, jittered, BLOCKING_WALLS, touching=True, closed_ends=True)
+    same_side = ~segments_block(states, jittered, BLOCKING_WALLS, touching=True)
     same_move = np.all(np.abs((moves(states, deltas) - states) - (moves(jittered, deltas) - jittered)) < 1e-9, axis=1)
     return same_side & same_move
 
@@ -239,8 +239,8 @@ def slid_moves(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) ->
     named, action = names.any(axis=1), names.argmax(axis=1)
     other = np.any(np.abs(made - (stored_end - states)) >= 1e-9, axis=1)
     near = (np.abs(end - stored_end).max(axis=1) <= np.abs(jittered - states).max(axis=1) + 1e-9)
-    apart = (segments_block(states, jittered, BLOCKING_WALLS, touching=True, closed_ends=True)
-             | segments_block(stored_end, end, BLOCKING_WALLS, touching=True, closed_ends=True))
+    apart = (segments_block(states, jittered, BLOCKING_WALLS, touching=True)
+             | segments_block(stored_end, end, BLOCKING_WALLS, touching=True))
     return np.where(named & (action != 0) & other & near & ~apart, action, -1)
 
 

@@ -169,26 +169,33 @@ def _point_segment_distance(points: np.ndarray, p: np.ndarray, q: np.ndarray) ->
     return np.linalg.norm(points - (p + t[:, None] * d), axis=1)
 
 
-def test_v2_closes_the_walls_ends_and_v1_keeps_them_open():
-    """v2 (what ``gear run`` makes): a move that touches a wall's end is blocked (the door
-    corner (-0.4, 0): N from below it stays); v1 passed through. A random walk on v2, from
-    the grid where the collection lives, never touches a wall's end."""
+def _walk_touches(env, steps: int, seed: int) -> int:
+    """Moves of a random walk on ``env`` from the start that touch a wall's end."""
+    ends = np.unique(np.concatenate([WALLS[:, :2], WALLS[:, 2:]]), axis=0)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed, options={"state": np.array([0.4, -0.4])})
+    touched = 0
+    for a in rng.integers(1, 9, steps):
+        before = env.state.copy()
+        env.step(int(a))
+        touched += bool((_point_segment_distance(ends, before, env.state.copy()) < 1e-9).any())
+    return touched
+
+
+def test_closed_ends_block_a_move_through_a_doors_corner_and_gears_four_rooms_passes():
+    """``gear/FourRoomsClosedEnds-v0``: a move that touches a wall's end is blocked (the door
+    corner (-0.4, 0): N from below it stays, and along the wall's line onto its end too);
+    gear's Four Rooms (v1) passes through. A random walk from the start on the grid touches
+    a wall's end often on v1, never with the ends closed."""
     import gymnasium
 
-    import envs
-
-    v1, v2 = gymnasium.make("gear/FourRooms-v1").unwrapped, gymnasium.make("gear/FourRooms-v2").unwrapped
-    for env, after in ((v1, [-0.4, 0.0]), (v2, [-0.4, -0.05]), (envs.make_env("four_rooms"), [-0.4, -0.05])):
+    closed, v1 = gymnasium.make("gear/FourRoomsClosedEnds-v0").unwrapped, make_env("four_rooms")
+    for env, after_n, after_w in ((v1, [-0.4, 0.0], [-0.4, 0.0]), (closed, [-0.4, -0.05], [-0.35, 0.0])):
         env.reset(seed=0, options={"state": np.array([-0.4, -0.05])})
         env.step(3)  # N
-        assert env.state == pytest.approx(after)
-    ends = np.unique(np.concatenate([WALLS[:, :2], WALLS[:, 2:]]), axis=0)
-    rng = np.random.default_rng(0)
-    v2.reset(seed=0, options={"state": np.array([0.4, -0.4])})
-    touched, moved = 0, 0
-    for a in rng.integers(1, 9, 6000):
-        before = v2.state.copy()
-        v2.step(int(a))
-        moved += bool(np.any(v2.state != before))
-        touched += bool((_point_segment_distance(ends, before, v2.state.copy()) < 1e-9).any())
-    assert touched == 0 and moved > 4000
+        assert env.state == pytest.approx(after_n)
+        env.reset(seed=0, options={"state": np.array([-0.35, 0.0])})  # in the door, on the wall's line
+        env.step(5)  # W, onto the wall's end (-0.4, 0)
+        assert env.state == pytest.approx(after_w)
+    assert _walk_touches(closed, 6000, 0) == 0
+    assert _walk_touches(make_env("four_rooms"), 6000, 0) > 50

@@ -194,7 +194,7 @@ def test_a_jittered_state_is_kept_only_where_the_stored_move_means_the_same():
     cases = [  # (stored state, action, jittered state, kept)
         ((0.20, -0.05), E, (0.20, 0.01), False),   # the jitter crosses the wall y = 0
         ((0.20, -0.05), E, (0.21, -0.01), True),   # below it still, E moves 0.05 from both
-        ((0.05, 0.25), W, (0.03, 0.20), False),    # the door corner: W through the door, on the corner's row blocked
+        ((0.05, 0.20), W, (0.03, 0.19), False),    # the door corner: W through the door, below it W is blocked
         ((0.05, 0.25), W, (0.03, 0.27), True),     # in the door: W goes through from both
         ((0.55, -0.30), E, (0.58, -0.30), False),  # E to the arena's edge moves 0.05, from 0.58 only 0.02
         ((-0.30, -0.05), N, (-0.32, 0.02), True),  # through the door between the two left rooms: no wall between
@@ -232,10 +232,9 @@ def test_policy_training_trains_refused_jitter_at_the_stored_state():
 
 
 def _walk_west_through_the_corner():
-    """A stream along the row y = -0.40 from x = 0.30 to -0.20, W every step: on v1's grid it
-    passed exactly through the lower corner of the door in the wall x = 0 (a hair below
-    that row the same W runs into the wall). v2 closes the corner, so the robot no longer
-    walks it; the checks read the stream's moves all the same."""
+    """A stream along the row y = -0.40 from x = 0.30 to -0.20, W every step: on the grid it
+    passes exactly through the lower corner of the door in the wall x = 0 (a hair below
+    that row the same W runs into the wall)."""
     xs = np.round(np.arange(0.30, -0.2001, -0.05), 6)
     states = np.stack([xs[:-1], np.full(len(xs) - 1, -0.40)], 1)
     next_states = np.stack([xs[1:], np.full(len(xs) - 1, -0.40)], 1)
@@ -280,34 +279,33 @@ def test_a_stored_move_that_goes_nowhere_from_its_jittered_state_is_trained_away
 
 def test_a_slide_from_a_jittered_state_is_named_by_the_move_it_makes():
     """Four Rooms' slides, by hand: beside the wall x = 0 above the door the stored SW from
-    (0.05, -0.20) into the door slides S from a state off the wall above it, and ends 0.03
-    from the stored end: trained as S; below the wall y = 0 a NE that ends on it slides E.
-    The same move from both, a move into a wall's end, a jitter across a wall: none."""
+    (0.05, -0.15) slides S from a state a hair off the wall, and ends 0.01 from the stored
+    end: trained as S. The same move from both, a move into the wall, a jitter across a
+    wall, and a slide ending farther off than the jitter: none."""
     from envs import jitter_checks
 
     *_, slid = jitter_checks("four_rooms")
     N, W, E, NE, NW, SW, S = 3, 5, 1, 2, 4, 6, 7
     cases = [  # (stored state, action, jittered state, the move made there or -1)
-        ((0.05, -0.20), SW, (0.01, -0.17), S),     # SW and W are blocked by the wall x = 0: S
+        ((0.05, -0.15), SW, (0.01, -0.16), S),     # W is blocked by the wall x = 0: S
         ((0.05, -0.15), NW, (0.01, -0.14), -1),    # NW slides N from both
         ((0.05, -0.25), W, (0.01, -0.24), -1),     # in the door: W from both
-        ((0.05, -0.20), W, (0.01, -0.19), -1),     # into the wall's end, into the wall: nowhere from both
+        ((0.05, -0.20), W, (0.01, -0.19), -1),     # into the wall: goes nowhere
         ((-0.02, -0.25), NE, (-0.02, -0.24), -1),  # NE from both (through the door)
-        ((-0.05, -0.25), NE, (-0.02, -0.205), -1),  # NE slides E through the door from both (v2: the corner closed)
-        ((0.20, -0.10), NE, (0.22, -0.05), E),     # from there NE ends on the wall y = 0: E, 0.02 off the stored end
+        ((-0.05, -0.25), NE, (-0.02, -0.205), E),  # NE slides E through the door, 0.03 off the stored end
         ((0.20, -0.05), NE, (0.20, 0.01), -1),     # the jitter crosses the wall y = 0
-        ((0.04, -0.15), SW, (0.04, -0.14), -1),    # slides S from both
+        ((0.04, -0.15), SW, (0.04, -0.14), -1),    # slides S, ending 0.04 off; the jitter was 0.01
     ]
     states, actions, jittered, expected = (np.array([c[k] for c in cases]) for k in range(4))
     np.testing.assert_array_equal(slid(states, actions, jittered), expected)
 
 
 def _walk_south_west_past_the_wall():
-    """A stream SW from (0.05, -0.20) into the door in the wall x = 0 and W through it to
-    (-0.05, -0.25): from a state off the wall above the door the stored SW slides S."""
-    states = np.array([[0.05, -0.20], [0.0, -0.25]])
-    actions = np.array([6, 5])
-    next_states = np.array([[0.0, -0.25], [-0.05, -0.25]])
+    """A stream SW from (0.05, -0.15) to the door in the wall x = 0 and W through it to
+    (-0.20, -0.25): from a state a hair off the wall the stored SW slides S."""
+    states = np.array([[0.05, -0.15], [0.0, -0.20], [-0.05, -0.25], [-0.10, -0.25], [-0.15, -0.25]])
+    actions = np.array([6, 6, 5, 5, 5])
+    next_states = np.array([[0.0, -0.20], [-0.05, -0.25], [-0.10, -0.25], [-0.15, -0.25], [-0.20, -0.25]])
     reps = 40
     return (np.tile(states, (reps, 1)), np.tile(actions, reps), np.tile(next_states, (reps, 1)),
             np.repeat(np.arange(reps), len(states)))
@@ -322,8 +320,8 @@ def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_as_the
     policy, out = _train_jittered(stream, 5, jitter_keeps=keeps, goes_nowhere=nowhere,
                                   slid_moves=slid if with_slides else None)
     states = stream[0]
-    beside = np.array([[0.01, -0.15], [0.02, -0.155], [0.005, -0.16]])  # SW slides S from here
-    goal = np.array([-0.05, -0.25])
+    beside = np.array([[0.01, -0.16], [0.015, -0.14], [0.01, -0.12]])  # SW slides S from here
+    goal = np.array([-0.2, -0.25])
     with torch.no_grad():
         mode = policy.logits(as_tensor(beside), as_tensor(np.tile(goal, (3, 1)))).argmax(-1).numpy()
         stored = policy.logits(as_tensor(states[:1]), as_tensor(goal[None])).argmax(-1).item()
