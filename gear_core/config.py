@@ -448,6 +448,8 @@ class RunConfig:
         closest to the goal, the ones sub-goal selection picks from; gear_core/queries.py);
         None, the default: the env's (``ranked`` on LoCoBot, ``random`` elsewhere).
     label_top_fraction: with ``ranked``, the share of the pool that counts as "closest".
+    label_pool_rounds: the states a round's comparisons are drawn from are those of the
+        shards of the last this many rounds (every collector's); 0: of every round so far.
     oracle: the env's synthetic human (its ``EnvSpec.oracles``: the oracle distance the
         oracle labeller, FBRL's reward and the logged distances use); empty, the default:
         the env's own. The pusher: ``paths`` (the puck's way round the walls, its
@@ -488,6 +490,7 @@ class RunConfig:
     max_labels: int | None = None
     label_queries: str | None = None
     label_top_fraction: float = 0.1
+    label_pool_rounds: int = 5
     oracle: str = ""
     oracle_noise: float = 0.0
     eval_every_rounds: int = 5
@@ -533,6 +536,10 @@ class RunConfig:
             raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
         if not 0.0 < self.label_top_fraction <= 1.0:
             raise ValueError(f"label_top_fraction must be in (0, 1], got {self.label_top_fraction!r}")
+        if isinstance(self.label_pool_rounds, bool) or not isinstance(self.label_pool_rounds, int) \
+                or self.label_pool_rounds < 0:
+            raise ValueError(f"label_pool_rounds must be an integer >= 0 (0: every round so far), "
+                             f"got {self.label_pool_rounds!r}")
         if not 0.0 <= self.oracle_noise <= 0.5:
             raise ValueError(f"oracle_noise must be in [0, 0.5], got {self.oracle_noise}")
         if self.eval_temperature < 0:

@@ -19,7 +19,6 @@ from tasks.context import RunContext, configure_torch
 from tasks.models import load_latest_proximity
 from tasks.records import record_name
 
-RECENT_SHARDS = 5  # rounds
 
 
 def make_label_source(ctx: RunContext, round_index: int, for_request: bool = True) -> LabelSource:
@@ -43,15 +42,16 @@ def make_label_source(ctx: RunContext, round_index: int, for_request: bool = Tru
 
 
 def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.DataFrame:
-    """``n_pairs`` pairs of states from the shards of the most recent rounds (every
-    collector's), each with a goal: the forward and the backward goal in turn (one
-    proximity model serves both). Which pairs: ``label_queries`` (gear_core/queries.py);
+    """``n_pairs`` pairs of states from the shards of the last ``label_pool_rounds`` rounds
+    (every collector's; 0: every round so far), each with a goal: the forward and the
+    backward goal in turn (one proximity model serves both). Which pairs: ``label_queries`` (gear_core/queries.py);
     ``ranked`` draws uniformly until a proximity model exists."""
     store = ctx.store
     env = ctx.make_env()
     d = env.spec_.state_dim
     keys = store.shards()
-    recent = set(sorted({k.round for k in keys if k.round <= round_index})[-RECENT_SHARDS:])
+    rounds = sorted({k.round for k in keys if k.round <= round_index})
+    recent = set(rounds[-ctx.config.label_pool_rounds:] if ctx.config.label_pool_rounds else rounds)
     keys = [k for k in keys if k.round in recent]
     states = np.concatenate([frame_states(store.read_shard(k), "next_obs", d) for k in keys]) if keys else np.zeros((0, d))
     if len(states) < 2 or n_pairs == 0:

@@ -443,7 +443,7 @@ def test_ranked_queries_ask_about_the_states_the_latest_proximity_model_ranks_cl
     from infra.checkpoints import proximity_from_bytes
     from infra.shards import RunStore
     from tasks.buffer import frame_states
-    from tasks.labels import RECENT_SHARDS
+    from gear_core.config import RunConfig
 
     over = _overrides() | {"label_queries": "ranked", "label_top_fraction": 0.2, "eval_every_rounds": 5}
     gear_run_flow(steps=1200, seed=4, data_dir=str(tmp_path), run_id="ranked", overrides=over)
@@ -451,7 +451,7 @@ def test_ranked_queries_ask_about_the_states_the_latest_proximity_model_ranks_cl
     env = make_env("four_rooms")
     model, _ = proximity_from_bytes(run.store.get_bytes(run.checkpoint_key("proximity", 1)))
     pool = np.concatenate([frame_states(run.read_shard(k), "next_obs", 2) for k in run.shards()
-                           if k.round <= 2][-RECENT_SHARDS:])
+                           if k.round <= 2][-RunConfig().label_pool_rounds:])
     asked = run.read_request("round-000002")
     for goal, rows in ((env.forward_goal, asked.iloc[::2]), (env.backward_goal, asked.iloc[1::2])):
         d = model.distance(pool, goal)

@@ -170,3 +170,32 @@ def test_a_failing_harvest_is_counted_and_tried_again_with_backoff(tmp_path, mon
     assert [harvest_labels.fn(ctx, r) for r in range(9)] == outs and len(calls) == 8
     assert label_tasks.label_trouble_metrics({"errors_total": 2, "refused_total": 1}, outs[-1]) == {
         "label_errors": 5.0, "label_requests_refused": 1.0}
+
+
+@pytest.mark.parametrize("pool_rounds", [5, 0])
+def test_comparisons_are_drawn_from_the_last_label_pool_rounds_rounds_or_all(tmp_path, pool_rounds):
+    """Round r's comparisons come from the shards of the last ``label_pool_rounds`` rounds
+    (5, the default), or from every round so far (0): a state only round 0 visited is asked
+    about with 0 and never with 5 at round 9; ``label_pool_rounds`` below 0 is refused."""
+    import pandas as pd
+
+    from infra.shards import TRAJECTORY_COLUMNS, ShardKey
+
+    ctx = RunContext(config=RunConfig(label_pool_rounds=pool_rounds), data_dir=str(tmp_path), run_id="pool",
+                     tracking_uri="unused", mlflow_run_id="unused")
+    n = 200
+    for r in range(10):
+        x = np.full(n, -0.5 if r == 0 else 0.4)  # round 0 in the left rooms, the rest at the start
+        df = pd.DataFrame({c: np.zeros(n, dtype=np.int64) for c in TRAJECTORY_COLUMNS})
+        df = df.assign(run_id="pool", shard_id=r, row=np.arange(n), obs_0=x, obs_1=-0.4, next_obs_0=x,
+                       next_obs_1=np.linspace(-0.45, -0.35, n))
+        ctx.store.write_shard(ShardKey(r), df)
+    asked = label_tasks.comparison_pairs(ctx, 9, 400)
+    xs = np.concatenate([np.stack(asked[c].to_numpy())[:, 0] for c in ("s_i", "s_j")])
+    share_left = float(np.mean(xs < 0))
+    if pool_rounds == 5:
+        assert share_left == 0.0
+    else:  # one round in ten
+        assert 0.05 < share_left < 0.15
+    with pytest.raises(ValueError, match=r"label_pool_rounds must be an integer >= 0 \(0: every round so far\), got -1"):
+        RunConfig(label_pool_rounds=-1)
