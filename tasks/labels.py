@@ -20,7 +20,6 @@ from tasks.models import load_latest_proximity
 from tasks.records import record_name
 
 
-
 def make_label_source(ctx: RunContext, round_index: int, for_request: bool = True) -> LabelSource:
     """The configured source: oracle (here), web page or MTurk HITs (infra). A web or
     MTurk source built only to harvest gets no env (it renders nothing)."""
@@ -44,8 +43,9 @@ def make_label_source(ctx: RunContext, round_index: int, for_request: bool = Tru
 def comparison_pairs(ctx: RunContext, round_index: int, n_pairs: int) -> pd.DataFrame:
     """``n_pairs`` pairs of states from the shards of the last ``label_pool_rounds`` rounds
     (every collector's; 0: every round so far), each with a goal: the forward and the
-    backward goal in turn (one proximity model serves both). Which pairs: ``label_queries`` (gear_core/queries.py);
-    ``ranked`` draws uniformly until a proximity model exists."""
+    backward goal in turn (one proximity model serves both). Which pairs:
+    ``label_queries`` (gear_core/queries.py); ``ranked`` draws uniformly until a proximity
+    model exists."""
     store = ctx.store
     env = ctx.make_env()
     d = env.spec_.state_dim

@@ -439,11 +439,11 @@ def test_the_evaluation_video_plays_in_chromium_from_the_mlflow_server(tiny_run,
 
 def test_ranked_queries_ask_about_the_states_the_latest_proximity_model_ranks_closest(prefect_harness, tmp_path):
     from envs import make_env
+    from gear_core.config import RunConfig
     from infra.blob_store import LocalBlobStore
     from infra.checkpoints import proximity_from_bytes
     from infra.shards import RunStore
     from tasks.buffer import frame_states
-    from gear_core.config import RunConfig
 
     over = _overrides() | {"label_queries": "ranked", "label_top_fraction": 0.2, "eval_every_rounds": 5}
     gear_run_flow(steps=1200, seed=4, data_dir=str(tmp_path), run_id="ranked", overrides=over)
