@@ -29,6 +29,11 @@ def label_stretches(schedule: str) -> tuple[tuple[int, int], ...]:
     return tuple(stretches)
 
 
+def _whole(value, least: int = 0) -> bool:
+    """Whether ``value`` is an int (not a bool) of at least ``least``."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
         if not value > 0:
@@ -372,7 +377,7 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.hidden must be positive widths, got {self.hidden!r}")
         for name, least in (("n_epochs", 1), ("batch_size", 2)):  # SB3 asserts a minibatch of at least 2
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            if not _whole(value, least):
                 raise ValueError(f"PPOConfig.{name} must be an integer >= {least}, got {value!r}")
 
 
@@ -515,8 +520,7 @@ class RunConfig:
             raise ValueError(f"unknown labeler {self.labeler!r}; accepted: {', '.join(LABELERS)}")
         if not isinstance(self.steps, int) or self.steps <= 0:
             raise ValueError(f"steps (the env-step budget) must be a positive integer, got {self.steps!r}")
-        if (not isinstance(self.collectors, int) or isinstance(self.collectors, bool)
-                or not 1 <= self.collectors <= MAX_COLLECTORS):
+        if not _whole(self.collectors, 1) or self.collectors > MAX_COLLECTORS:
             raise ValueError(f"collectors must be an integer from 1 to {MAX_COLLECTORS}, got {self.collectors!r}")
         if not isinstance(self.collect_ahead, bool):
             raise ValueError(f"collect_ahead must be true or false, got {self.collect_ahead!r}")
@@ -525,7 +529,7 @@ class RunConfig:
                              "on-policy and trains on the rollouts of the policy it updates; accepted: false")
         if self.round_steps <= 0 or self.warmup_steps < 0:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
-        if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 0:
+        if not _whole(self.demos):
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
         if any(v is not None and v < 0 for v in (self.labels_per_round, self.max_labels)):
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
@@ -536,16 +540,14 @@ class RunConfig:
             raise ValueError(f"unknown label_queries {self.label_queries!r}; accepted: {', '.join(LABEL_QUERIES)}")
         if not 0.0 < self.label_top_fraction <= 1.0:
             raise ValueError(f"label_top_fraction must be in (0, 1], got {self.label_top_fraction!r}")
-        if isinstance(self.label_pool_rounds, bool) or not isinstance(self.label_pool_rounds, int) \
-                or self.label_pool_rounds < 0:
+        if not _whole(self.label_pool_rounds):
             raise ValueError(f"label_pool_rounds must be an integer >= 0 (0: every round so far), "
                              f"got {self.label_pool_rounds!r}")
         if not 0.0 <= self.oracle_noise <= 0.5:
             raise ValueError(f"oracle_noise must be in [0, 0.5], got {self.oracle_noise}")
         if self.eval_temperature < 0:
             raise ValueError(f"eval_temperature must be >= 0, got {self.eval_temperature}")
-        if not isinstance(self.eval_video_frames, int) or isinstance(self.eval_video_frames, bool) \
-                or self.eval_video_frames < 0:
+        if not _whole(self.eval_video_frames):
             raise ValueError(f"eval_video_frames must be an integer >= 0 (0: no video), got {self.eval_video_frames!r}")
         if self.eval_every_rounds <= 0 or self.eval_episodes <= 0 or self.eval_batch <= 0:
             raise ValueError("eval_every_rounds, eval_episodes and eval_batch must be > 0, got "
