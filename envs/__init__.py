@@ -46,12 +46,19 @@ def env_spec(name: str) -> EnvSpec:
     return spec if isinstance(spec, EnvSpec) else make_env(name).spec_
 
 
-def jitter_checks(name: str) -> tuple:
-    """Env ``name``'s checks of jittered training states: (``GoalEnv.jitter_keeps``,
-    ``GoalEnv.goes_nowhere``, ``GoalEnv.slid_moves``), each None where the env has none."""
+JITTER_HOOKS = ("jitter_keeps", "goes_nowhere", "slid_moves", "falls_short")
+
+
+def jitter_checks(name: str, hooks: tuple[str, ...] = JITTER_HOOKS[:3]) -> tuple:
+    """Env ``name``'s checks of jittered training states, the ``hooks`` named (by default
+    ``GoalEnv.jitter_keeps``, ``GoalEnv.goes_nowhere``, ``GoalEnv.slid_moves``; also
+    ``GoalEnv.falls_short``), each None where the env has none."""
+    unknown = [h for h in hooks if h not in JITTER_HOOKS]
+    if unknown:
+        raise ValueError(f"jitter_checks: unknown hook(s) {unknown!r}, accepted: {', '.join(JITTER_HOOKS)}")
     _load_builtin()
     factory = _REGISTRY.get(name)
-    return tuple(getattr(factory, hook, None) for hook in ("jitter_keeps", "goes_nowhere", "slid_moves"))
+    return tuple(getattr(factory, hook, None) for hook in hooks)
 
 
 def has_teleop(name: str) -> bool:

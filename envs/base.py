@@ -208,6 +208,10 @@ class GoalEnv(gym.Env):
     # mask``, pure): a jittered state from which the stored move would not move the robot
     # trains the blocked-move term for it; None: no such model
     goes_nowhere = None
+    # the env's model of moves into a wall in part or whole (``falls_short(states, actions)
+    # -> bool mask``, pure): the move does not make the displacement its action names (it
+    # slides, stops, or is clipped at the edge); None: no such model
+    falls_short = None
     # the env's model of slides (``slid_moves(states, actions, jittered) -> int array``,
     # pure): for a refused jittered state, the action naming the move the stored one makes
     # from there where it ends near the stored move's end (-1: none); None: no such model

@@ -167,6 +167,10 @@ class FourRoomsEnv(GoalEnv):
         return goes_nowhere(states, actions)  # (GoalEnv.goes_nowhere)
 
     @staticmethod
+    def falls_short(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return falls_short(states, actions)  # (GoalEnv.falls_short)
+
+    @staticmethod
     def slid_moves(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
         return slid_moves(states, actions, jittered)  # (GoalEnv.slid_moves)
 
@@ -219,6 +223,15 @@ def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     states = np.atleast_2d(states)
     deltas = ACTION_DELTAS[np.asarray(actions, dtype=np.int64)]
     return np.all(np.abs(moves(states, deltas) - states) < 1e-12, axis=1)
+
+
+def falls_short(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Whether each move does not make the displacement its action names: it slides along
+    a wall, stops at one, or is clipped at the arena's edge (a move into a wall in part or
+    whole; the no-op makes its own, none)."""
+    states = np.atleast_2d(states)
+    deltas = ACTION_DELTAS[np.asarray(actions, dtype=np.int64)]
+    return np.any(np.abs((moves(states, deltas) - states) - deltas) > 1e-12, axis=1)
 
 
 def slid_moves(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:

@@ -119,6 +119,13 @@ class PolicyConfig:
     move goes nowhere (the env's ``GoalEnv.goes_nowhere``: into a wall) also trains the
     blocked-move term (blocked_weight) for that move and the pair's goal: a hair off the
     grid, beside a door's corner, the stored way through is a push into the wall.
+    jitter_into_walls: with jitter_checked, a refused jittered state from which the stored
+    move falls short of the displacement its action names (the env's
+    ``GoalEnv.falls_short``: it slides along a wall, stops, or is clipped at the edge)
+    trains the blocked-move term for that move and the pair's goal, whether or not it goes
+    nowhere (jitter_blocked: only those that go nowhere): a hair off a wall, the diagonal
+    that went through a door's corner from the stored state slides along the wall. Off by
+    default.
     jitter_slides: with jitter_checked, a refused jittered state from which the stored
     move slides along a wall (or no longer slides) but ends near the stored move's end
     (the env's ``GoalEnv.slid_moves``) is trained there on the action naming the move
@@ -145,6 +152,7 @@ class PolicyConfig:
     jitter_checked: bool = True
     jitter_blocked: bool = True
     jitter_slides: bool = False
+    jitter_into_walls: bool = False
     relabel_min_gap: float = 0.0
 
     def __post_init__(self) -> None:

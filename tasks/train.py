@@ -41,9 +41,13 @@ def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> 
 
 def jitter_hooks(c) -> dict:
     """The env's checks of jittered states that the run's policy config turns on."""
-    keeps, nowhere, slid = jitter_checks(c.env)
+    keeps, nowhere, slid, short = jitter_checks(c.env, ("jitter_keeps", "goes_nowhere", "slid_moves", "falls_short"))
     keeps = keeps if c.policy.jitter_checked else None
-    return {"jitter_keeps": keeps, "goes_nowhere": nowhere if keeps is not None and c.policy.jitter_blocked else None,
+    if c.policy.jitter_into_walls:  # every move into a wall, in part too, not only those that go nowhere
+        nowhere = short
+    return {"jitter_keeps": keeps,
+            "goes_nowhere": nowhere if keeps is not None and (c.policy.jitter_blocked or c.policy.jitter_into_walls)
+            else None,
             "slid_moves": slid if keeps is not None and c.policy.jitter_slides else None}
 
 
