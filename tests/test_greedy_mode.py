@@ -332,6 +332,48 @@ def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_as_the
         assert "policy_jitter_slid" not in out and (mode == 6).all()
 
 
+def test_a_move_falls_short_where_it_slides_stops_or_is_clipped():
+    from envs import jitter_checks
+
+    (short,) = jitter_checks("four_rooms", ("falls_short",))
+    N, NW, SW, S, NOOP = 3, 4, 6, 7, 0
+    cases = [  # (state, action, falls short)
+        ((0.002, -0.15), NW, True),   # beside the wall x = 0: slides N
+        ((0.002, -0.15), SW, True),   # slides S
+        ((0.05, -0.15), SW, False),   # through the door's corner (0, -0.2): the whole move
+        ((0.002, -0.15), S, False),
+        ((0.05, -0.10), 5, True),     # W into the wall: goes nowhere
+        ((0.30, 0.58), N, True),      # clipped at the arena's edge
+        ((0.002, -0.15), NOOP, False),
+    ]
+    states, actions, expected = (np.array([c[k] for c in cases]) for k in range(3))
+    np.testing.assert_array_equal(short(states, actions), expected)
+    with pytest.raises(ValueError, match=r"unknown hook\(s\) \['falls'\], accepted: jitter_keeps, goes_nowhere"):
+        jitter_checks("four_rooms", ("falls",))
+
+
+@pytest.mark.parametrize("into_walls", [True, False])
+def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_away_there(into_walls):
+    """policy.jitter_into_walls: the stored SW through the door's corner slides S from a state
+    a hair off the wall x = 0; with the slides in the blocked-move term SW is no longer the
+    policy's mode there (without: it is, the way the argmax cycles N / S beside the wall)."""
+    from envs import jitter_checks
+
+    keeps, nowhere, short = jitter_checks("four_rooms", ("jitter_keeps", "goes_nowhere", "falls_short"))
+    stream = _walk_south_west_past_the_wall()
+    policy, out = _train_jittered(stream, 5, jitter_keeps=keeps, goes_nowhere=short if into_walls else nowhere)
+    beside = np.array([[0.01, -0.16], [0.015, -0.14], [0.01, -0.12]])  # SW slides S from here
+    goal = np.array([-0.2, -0.25])
+    with torch.no_grad():
+        p = torch.softmax(policy.logits(as_tensor(beside), as_tensor(np.tile(goal, (3, 1)))), -1)[:, 6].numpy()
+        stored = policy.logits(as_tensor(stream[0][:1]), as_tensor(goal[None])).argmax(-1).item()
+    assert stored == 6  # SW at the stored state either way
+    if into_walls:
+        assert out["policy_jitter_nowhere"] > 0.0 and p.max() < 0.5
+    else:
+        assert p.min() > 0.8
+
+
 def test_the_untried_mode_is_the_most_likely_action_not_taken_yet():
     from gear_core.policy import untried_mode
 
