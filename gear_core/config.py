@@ -124,8 +124,10 @@ class PolicyConfig:
     ``GoalEnv.falls_short``: it slides along a wall, stops, or is clipped at the edge)
     trains the blocked-move term for that move and the pair's goal, whether or not it goes
     nowhere (jitter_blocked: only those that go nowhere): a hair off a wall, the diagonal
-    that went through a door's corner from the stored state slides along the wall. Off by
-    default.
+    that went through a door's corner from the stored state slides along the wall. On by
+    default: on Four Rooms seeds 0/1/2 the argmax policy reads 0.99 / 0.94 / 1.00 at 30k
+    against 0.77 / 0.62 / 0.65 without (bench/RESULTS.md, "moves into a wall from jittered
+    states"); an env without ``falls_short`` (all but Four Rooms) is unchanged.
     jitter_slides: with jitter_checked, a refused jittered state from which the stored
     move slides along a wall (or no longer slides) but ends near the stored move's end
     (the env's ``GoalEnv.slid_moves``) is trained there on the action naming the move
@@ -152,7 +154,7 @@ class PolicyConfig:
     jitter_checked: bool = True
     jitter_blocked: bool = True
     jitter_slides: bool = False
-    jitter_into_walls: bool = False
+    jitter_into_walls: bool = True
     relabel_min_gap: float = 0.0
 
     def __post_init__(self) -> None:
@@ -416,7 +418,7 @@ class ClassifierConfig:
 LEGACY_VALUES: dict[str, dict] = {
     "policy": {"blocked_weight": 0.0, "erase_loops": False, "relabel_within_episode": False,
                "state_jitter": 0.0, "jitter_checked": False,
-               "jitter_blocked": False, "jitter_slides": False},
+               "jitter_blocked": False, "jitter_slides": False, "jitter_into_walls": False},
     "exploration": {"keep_blocked": False, "goal_when_reachable": False},
 }
 # The oracle a run stored before ``RunConfig.oracle`` existed used, by env (others: the
