@@ -125,7 +125,7 @@ class PolicyConfig:
     trains the blocked-move term for that move and the pair's goal, whether or not it goes
     nowhere (jitter_blocked: only those that go nowhere): a hair off a wall, the diagonal
     that went through a door's corner from the stored state slides along the wall. On by
-    default: on Four Rooms seeds 0/1/2 the argmax policy reads 0.99 / 0.94 / 1.00 at 30k
+    default: on Four Rooms seeds 0/1/2 the argmax policy reads 0.99 / 0.94 / 0.98 at 30k
     against 0.77 / 0.62 / 0.65 without (bench/RESULTS.md, "moves into a wall from jittered
     states"); an env without ``falls_short`` (all but Four Rooms) is unchanged.
     jitter_slides: with jitter_checked, a refused jittered state from which the stored
