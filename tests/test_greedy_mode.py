@@ -374,6 +374,24 @@ def test_a_stored_diagonal_that_slides_from_its_jittered_state_is_trained_away_t
         assert p.min() > 0.8
 
 
+def test_moves_into_walls_train_the_blocked_term_by_default_and_a_stored_config_keeps_them_off():
+    from envs import jitter_checks
+    from gear_core.config import PolicyConfig, RunConfig
+    from tasks.train import jitter_hooks
+
+    _, nowhere, short = jitter_checks("four_rooms", ("jitter_keeps", "goes_nowhere", "falls_short"))
+    assert PolicyConfig().jitter_into_walls is True
+    assert jitter_hooks(RunConfig(env="four_rooms"))["goes_nowhere"] is short
+    off = RunConfig(env="four_rooms", policy=PolicyConfig(jitter_into_walls=False))
+    assert jitter_hooks(off)["goes_nowhere"] is nowhere
+    alone = RunConfig(env="four_rooms", policy=PolicyConfig(jitter_into_walls=True, jitter_blocked=False))
+    assert jitter_hooks(alone)["goes_nowhere"] is short  # the slides' term needs no jitter_blocked
+    assert jitter_hooks(RunConfig(env="pusher"))["goes_nowhere"] is None  # no jitter check there
+    stored = RunConfig(env="four_rooms").to_dict()
+    del stored["policy"]["jitter_into_walls"]  # a run stored before the field: what it did then
+    assert RunConfig.from_dict(stored).policy.jitter_into_walls is False
+
+
 def test_the_untried_mode_is_the_most_likely_action_not_taken_yet():
     from gear_core.policy import untried_mode
 
