@@ -134,4 +134,4 @@ def _register_gymnasium_ids() -> None:
 
 _register_gymnasium_ids()
 
-__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "jitter_checks", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]
+__all__ = ["EnvSpec", "GoalEnv", "available_envs", "env_spec", "has_teleop", "JITTER_HOOKS", "jitter_checks", "make_env", "teleop_envs", "register", "GYMNASIUM_IDS"]

@@ -16,7 +16,7 @@ import torch
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from envs import jitter_checks
+from envs import JITTER_HOOKS, jitter_checks
 from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
 from gear_core.relabel import episode_streams, remove_stationary
@@ -41,9 +41,9 @@ def resumed_adam(model: torch.nn.Module, lr: float, checkpoint: dict | None) -> 
 
 def jitter_hooks(c) -> dict:
     """The env's checks of jittered states that the run's policy config turns on."""
-    keeps, nowhere, slid, short = jitter_checks(c.env, ("jitter_keeps", "goes_nowhere", "slid_moves", "falls_short"))
+    keeps, nowhere, slid, short = jitter_checks(c.env, JITTER_HOOKS)
     keeps = keeps if c.policy.jitter_checked else None
-    if c.policy.jitter_into_walls:  # every move into a wall, in part too, not only those that go nowhere
+    if c.policy.jitter_into_walls and short is not None:  # every move into a wall, in part too
         nowhere = short
     return {"jitter_keeps": keeps,
             "goes_nowhere": nowhere if keeps is not None and (c.policy.jitter_blocked or c.policy.jitter_into_walls)
