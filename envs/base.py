@@ -17,6 +17,8 @@ success test, and top-down renders of a state and a goal for labelling pages and
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from typing import Iterator
 
@@ -64,6 +66,8 @@ class EnvSpec:
         (state units, every dimension; 0: none).
     ema_decay: the policy's ``ema_decay`` (its acting average's decay per update) when
         the config leaves it to the env.
+    blocked_weight: the policy's ``blocked_weight`` (the weight of its blocked-move term)
+        when the config leaves it to the env.
     goal_when_reachable: gear's ``exploration.goal_when_reachable`` (the goal itself is
         commanded where the density reaches it) when the config leaves it to the env.
     density_kind: the reachability model of ``gear`` when the config does not set
@@ -96,6 +100,7 @@ class EnvSpec:
     label_queries: str = "random"
     state_jitter: float = 0.0
     ema_decay: float = 0.995
+    blocked_weight: float = 1.0
     goal_when_reachable: bool = False
     density_kind: str = "tabular"
     oracles: tuple[str, ...] = field(default=())
@@ -124,6 +129,9 @@ class EnvSpec:
                 raise ValueError(f"EnvSpec {self.name!r}: {label} has {len(value)} entries, accepted: {n} (or none)")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"EnvSpec {self.name!r}: ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if not (math.isfinite(self.blocked_weight) and self.blocked_weight >= 0.0):
+            raise ValueError(f"EnvSpec {self.name!r}: blocked_weight must be a finite number >= 0, "
+                             f"got {self.blocked_weight!r}")
 
     def facts(self) -> dict:
         """What a stored state, action or direction of this env means, as plain JSON

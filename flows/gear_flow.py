@@ -239,6 +239,7 @@ def effective_params(config: RunConfig) -> dict[str, str]:
         "effective.label_queries": config.queries(spec.label_queries),
         "effective.policy.state_jitter": str(config.policy_state_jitter(spec.state_jitter)),
         "effective.policy.ema_decay": str(config.policy_ema_decay(spec.ema_decay)),
+        "effective.policy.blocked_weight": str(config.policy_blocked_weight(spec.blocked_weight)),
         "effective.exploration.goal_when_reachable": str(config.exploration_for(spec.goal_when_reachable)
                                                          .goal_when_reachable),
         "effective.oracle": config.oracle or (spec.oracles[0] if spec.oracles else "the env's"),

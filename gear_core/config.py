@@ -86,7 +86,8 @@ class PolicyConfig:
     blocked_weight: weight of the blocked-move term: for stored steps that did not move
     the robot, -log(1 - pi(a_blocked | s, g)) for goals g drawn from the buffer's
     states, so no goal's most likely action at s is a move that goes nowhere (0: off;
-    blocked steps are never relabelled as a way to reach a goal either way).
+    blocked steps are never relabelled as a way to reach a goal either way; None, the
+    default: the env's ``blocked_weight``, 1 on every env).
     blocked_batch_size: blocked steps in each update's blocked-move term.
     erase_loops: loop-erased relabelling: a pair (t1, t2) whose stream comes back to
     state[t1] at a row t <= t2 takes its action (and its steps ahead) from the last such
@@ -146,7 +147,7 @@ class PolicyConfig:
     ema_decay: float | None = None
     relabel_discount: float = 0.97
     demo_fraction: float = 0.0
-    blocked_weight: float = 1.0
+    blocked_weight: float | None = None
     blocked_batch_size: int = 64
     erase_loops: bool = True
     relabel_within_episode: bool = False
@@ -161,8 +162,10 @@ class PolicyConfig:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
                                                   and math.isfinite(self.state_jitter) and self.state_jitter >= 0.0):
             raise ValueError(f"PolicyConfig.state_jitter must be a finite number >= 0 (state units), got {self.state_jitter!r}")
-        if not self.blocked_weight >= 0.0:
-            raise ValueError(f"PolicyConfig.blocked_weight must be >= 0, got {self.blocked_weight}")
+        if self.blocked_weight is not None and not (isinstance(self.blocked_weight, (int, float)) and not isinstance(
+                self.blocked_weight, bool) and math.isfinite(self.blocked_weight) and self.blocked_weight >= 0.0):
+            raise ValueError(f"PolicyConfig.blocked_weight must be a finite number >= 0 or None (the env's), "
+                             f"got {self.blocked_weight!r}")
         if not (math.isfinite(self.relabel_min_gap) and self.relabel_min_gap >= 0):
             raise ValueError(f"PolicyConfig.relabel_min_gap must be a finite number >= 0 (goal units), "
                              f"got {self.relabel_min_gap!r}")
@@ -597,6 +600,10 @@ class RunConfig:
         if self.exploration.goal_when_reachable is not None:
             return self.exploration
         return replace(self.exploration, goal_when_reachable=bool(env_goal_when_reachable))
+
+    def policy_blocked_weight(self, env_blocked_weight: float) -> float:
+        """The weight of the policy's blocked-move term (``policy.blocked_weight``; None: the env's)."""
+        return env_blocked_weight if self.policy.blocked_weight is None else self.policy.blocked_weight
 
     def policy_ema_decay(self, env_ema_decay: float) -> float:
         """The acting policy's moving-average decay (``policy.ema_decay``; None: the env's)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -160,6 +161,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                          "resolve it first (RunConfig.policy_ema_decay), accepted: a number in [0, 1)")
     ends = stream_ends(stream_ids)
     jitter = config.state_jitter or 0.0  # None (the env's) is resolved by the caller; here: none
+    if config.blocked_weight is None:  # the env's, resolved by the caller (tasks.train); here: 1
+        config = replace(config, blocked_weight=1.0)
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
     erased, kept, nowhere_share, slid_share, reached = [], [], [], [], []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0

@@ -84,7 +84,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     if len(blocked):  # (without blocked steps, keep_blocked off, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows
-    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter), ema_decay=ema_decay)
+    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter), ema_decay=ema_decay,
+                            blocked_weight=c.policy_blocked_weight(spec.blocked_weight))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
                          goal_index=spec.goal_index, **jitter_hooks(c))

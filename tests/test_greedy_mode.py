@@ -127,8 +127,19 @@ def test_a_policy_that_only_knows_blocked_moves_is_detected_and_trained_away(blo
 
 
 def test_blocked_weight_is_validated():
-    with pytest.raises(ValueError, match="blocked_weight must be >= 0"):
-        PolicyConfig(blocked_weight=-1.0)
+    for bad in (-1.0, float("nan"), "3", True):
+        with pytest.raises(ValueError, match=r"blocked_weight must be a finite number >= 0 or None \(the env's\), got"):
+            PolicyConfig(blocked_weight=bad)
+    from envs import env_spec
+    from gear_core.config import RunConfig
+
+    # None (the default) is the env's weight; a number set is the run's
+    assert PolicyConfig().blocked_weight is None
+    assert RunConfig(env="four_rooms").policy_blocked_weight(env_spec("four_rooms").blocked_weight) == 1.0
+    assert RunConfig(env="pusher").policy_blocked_weight(env_spec("pusher").blocked_weight) == 1.0
+    assert RunConfig(policy=PolicyConfig(blocked_weight=0.5)).policy_blocked_weight(3.0) == 0.5
+    stored = RunConfig(policy=PolicyConfig(blocked_weight=2.0)).to_dict()
+    assert RunConfig.from_dict(stored).policy.blocked_weight == 2.0
     with pytest.raises(ValueError, match="blocked_batch_size"):
         PolicyConfig(blocked_batch_size=0)
 
