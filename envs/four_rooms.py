@@ -106,6 +106,11 @@ FOUR_ROOMS_SPEC = EnvSpec(
     # with the goal itself commanded where the density reaches it seeds 0-2 reach 0.9 at
     # 16k / 11k / 16k and stay at or above 0.96 (bench/RESULTS.md, "the sub-goal trap")
     goal_when_reachable=True,
+    # with the slides of jittered states in the blocked-move term (policy.jitter_into_walls) the
+    # argmax policy still pushed into a wall beside a door's corner on seeds 4-8; three times
+    # the weight: at 0.97 or more at 30k on seeds 1, 4 and 5 (bench/RESULTS.md, "moves into a
+    # wall from jittered states")
+    blocked_weight=3.0,
 )
 RHO0_NOISE = 0.02
 

@@ -87,7 +87,7 @@ class PolicyConfig:
     the robot, -log(1 - pi(a_blocked | s, g)) for goals g drawn from the buffer's
     states, so no goal's most likely action at s is a move that goes nowhere (0: off;
     blocked steps are never relabelled as a way to reach a goal either way; None, the
-    default: the env's ``blocked_weight``, 1 on every env).
+    default: the env's ``blocked_weight``, 3 on Four Rooms and 1 elsewhere).
     blocked_batch_size: blocked steps in each update's blocked-move term.
     erase_loops: loop-erased relabelling: a pair (t1, t2) whose stream comes back to
     state[t1] at a row t <= t2 takes its action (and its steps ahead) from the last such

@@ -97,7 +97,7 @@ def test_mlflow_run_holds_metrics_params_and_a_loadable_policy(tiny_run):
     assert run.data.params["effective.labels_per_round"] == "40"  # TINY's
     assert run.data.params["policy.ema_decay"] == "None" and run.data.params["effective.policy.ema_decay"] == "0.995"
     assert (run.data.params["policy.blocked_weight"] == "None"
-            and run.data.params["effective.policy.blocked_weight"] == str(spec.blocked_weight))
+            and run.data.params["effective.policy.blocked_weight"] == "3.0")  # Four Rooms'
     assert (run.data.params["exploration.goal_when_reachable"] == "None"
             and run.data.params["effective.exploration.goal_when_reachable"] == "True")  # Four Rooms'
     assert run.data.params["env.success_threshold"] == str(spec.success_threshold)

@@ -135,7 +135,7 @@ def test_blocked_weight_is_validated():
 
     # None (the default) is the env's weight; a number set is the run's
     assert PolicyConfig().blocked_weight is None
-    assert RunConfig(env="four_rooms").policy_blocked_weight(env_spec("four_rooms").blocked_weight) == 1.0
+    assert RunConfig(env="four_rooms").policy_blocked_weight(env_spec("four_rooms").blocked_weight) == 3.0
     assert RunConfig(env="pusher").policy_blocked_weight(env_spec("pusher").blocked_weight) == 1.0
     assert RunConfig(policy=PolicyConfig(blocked_weight=0.5)).policy_blocked_weight(3.0) == 0.5
     stored = RunConfig(policy=PolicyConfig(blocked_weight=2.0)).to_dict()
