@@ -108,8 +108,8 @@ FOUR_ROOMS_SPEC = EnvSpec(
     goal_when_reachable=True,
     # with the slides of jittered states in the blocked-move term (policy.jitter_into_walls) the
     # argmax policy still pushed into a wall beside a door's corner on seeds 4-8; three times
-    # the weight: at 0.97 or more at 30k on seeds 1, 4 and 5 (bench/RESULTS.md, "moves into a
-    # wall from jittered states")
+    # the weight: at 0.97 or more at 30k on seeds 0, 1, 2, 4, 5 and 6 (bench/RESULTS.md, "moves
+    # into a wall from jittered states")
     blocked_weight=3.0,
 )
 RHO0_NOISE = 0.02
