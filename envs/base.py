@@ -18,7 +18,6 @@ success test, and top-down renders of a state and a goal for labelling pages and
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field
 from typing import Iterator
 

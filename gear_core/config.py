@@ -127,8 +127,8 @@ class PolicyConfig:
     nowhere (jitter_blocked: only those that go nowhere): a hair off a wall, the diagonal
     that went through a door's corner from the stored state slides along the wall. On by
     default: on Four Rooms seeds 0/1/2 the argmax policy reads 0.99 / 0.94 / 0.98 at 30k
-    against 0.77 / 0.62 / 0.65 without (bench/RESULTS.md, "moves into a wall from jittered
-    states"); an env without ``falls_short`` (all but Four Rooms) keeps jitter_blocked's term.
+    against 0.77 / 0.62 / 0.65 without (at blocked_weight 1; with Four Rooms' 3, 0.98 / 0.97 /
+    0.99: bench/RESULTS.md, "moves into a wall from jittered states"); an env without ``falls_short`` (all but Four Rooms) keeps jitter_blocked's term.
     jitter_slides: with jitter_checked, a refused jittered state from which the stored
     move slides along a wall (or no longer slides) but ends near the stored move's end
     (the env's ``GoalEnv.slid_moves``) is trained there on the action naming the move
