@@ -34,6 +34,11 @@ def _whole(value, least: int = 0) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= least
 
 
+def _finite_number(value) -> bool:
+    """Whether ``value`` is a finite int or float (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _positive(owner: str, **values: float) -> None:
     for name, value in values.items():
         if not value > 0:
@@ -59,8 +64,7 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.hidden must be positive widths, got {self.hidden!r}")
         if self.fourier_scale < 0:
             raise ValueError(f"NetworkConfig.fourier_scale must be >= 0, got {self.fourier_scale}")
-        if self.fourier_std is not None and not (isinstance(self.fourier_std, (int, float)) and not isinstance(
-                self.fourier_std, bool) and math.isfinite(self.fourier_std) and self.fourier_std > 0):
+        if self.fourier_std is not None and not (_finite_number(self.fourier_std) and self.fourier_std > 0):
             raise ValueError(f"NetworkConfig.fourier_std must be a finite number > 0 or None (the paper's 0.5 / d), "
                              f"got {self.fourier_std!r}")
 
@@ -128,7 +132,8 @@ class PolicyConfig:
     that went through a door's corner from the stored state slides along the wall. On by
     default: on Four Rooms seeds 0/1/2 the argmax policy reads 0.99 / 0.94 / 0.98 at 30k
     against 0.77 / 0.62 / 0.65 without (at blocked_weight 1; with Four Rooms' 3, 0.98 / 0.97 /
-    0.99: bench/RESULTS.md, "moves into a wall from jittered states"); an env without ``falls_short`` (all but Four Rooms) keeps jitter_blocked's term.
+    0.99: bench/RESULTS.md, "moves into a wall from jittered states"); an env without
+    ``falls_short`` (all but Four Rooms) keeps jitter_blocked's term.
     jitter_slides: with jitter_checked, a refused jittered state from which the stored
     move slides along a wall (or no longer slides) but ends near the stored move's end
     (the env's ``GoalEnv.slid_moves``) is trained there on the action naming the move
@@ -162,8 +167,7 @@ class PolicyConfig:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
                                                   and math.isfinite(self.state_jitter) and self.state_jitter >= 0.0):
             raise ValueError(f"PolicyConfig.state_jitter must be a finite number >= 0 (state units), got {self.state_jitter!r}")
-        if self.blocked_weight is not None and not (isinstance(self.blocked_weight, (int, float)) and not isinstance(
-                self.blocked_weight, bool) and math.isfinite(self.blocked_weight) and self.blocked_weight >= 0.0):
+        if self.blocked_weight is not None and not (_finite_number(self.blocked_weight) and self.blocked_weight >= 0.0):
             raise ValueError(f"PolicyConfig.blocked_weight must be a finite number >= 0 or None (the env's), "
                              f"got {self.blocked_weight!r}")
         if not (math.isfinite(self.relabel_min_gap) and self.relabel_min_gap >= 0):

@@ -44,10 +44,10 @@ def jitter_hooks(c) -> dict:
     keeps, nowhere, slid, short = jitter_checks(c.env, JITTER_HOOKS)
     keeps = keeps if c.policy.jitter_checked else None
     if c.policy.jitter_into_walls and short is not None:  # every move into a wall, in part too
-        nowhere = short
-    return {"jitter_keeps": keeps,
-            "goes_nowhere": nowhere if keeps is not None and (c.policy.jitter_blocked or c.policy.jitter_into_walls)
-            else None,
+        into_wall = short
+    else:
+        into_wall = nowhere if c.policy.jitter_blocked else None
+    return {"jitter_keeps": keeps, "goes_nowhere": into_wall if keeps is not None else None,
             "slid_moves": slid if keeps is not None and c.policy.jitter_slides else None}
 
 
