@@ -62,7 +62,11 @@ class EnvSpec:
     label_queries: which pairs are asked (``RunConfig.label_queries``) when the config
         leaves it to the env: ``random`` or ``ranked``.
     state_jitter: the policy's ``state_jitter`` when the config leaves it to the env
-        (state units, every dimension; 0: none).
+        (state units; 0: none).
+    jitter_dims: the state dimensions the policy's state jitter moves (empty: all).
+        LoCoBot's heading alone: a reset-free run turns in exact 30-degree steps from
+        the one heading it started at, so its stored headings lie on one lattice of 12
+        and an evaluation start off it is a heading the policy never saw.
     ema_decay: the policy's ``ema_decay`` (its acting average's decay per update) when
         the config leaves it to the env.
     blocked_weight: the policy's ``blocked_weight`` (the weight of its blocked-move term)
@@ -98,6 +102,7 @@ class EnvSpec:
     labels_per_round: int = 100
     label_queries: str = "random"
     state_jitter: float = 0.0
+    jitter_dims: tuple[int, ...] = field(default=())
     ema_decay: float = 0.995
     blocked_weight: float = 1.0
     goal_when_reachable: bool = False
@@ -118,6 +123,8 @@ class EnvSpec:
             raise ValueError(f"EnvSpec {self.name!r}: periodic_dims {self.periodic_dims} must index the {d} state dims")
         if any(not 0 <= i < d for i in self.goal_dims):
             raise ValueError(f"EnvSpec {self.name!r}: goal_dims {self.goal_dims} must index the {d} state dims")
+        if any(not 0 <= i < d for i in self.jitter_dims):
+            raise ValueError(f"EnvSpec {self.name!r}: jitter_dims {self.jitter_dims} must index the {d} state dims")
         if self.n_actions < 2:
             raise ValueError(f"EnvSpec {self.name!r}: n_actions must be >= 2, got {self.n_actions}")
         for label, value, n in (("state_names", self.state_names, d), ("state_units", self.state_units, d),
@@ -169,6 +176,11 @@ class EnvSpec:
     def goal_index(self) -> np.ndarray:
         """Indices of the goal dimensions the success test reads."""
         return np.asarray(self.goal_dims or range(self.state_dim), dtype=np.int64)
+
+    @property
+    def jitter_index(self) -> np.ndarray:
+        """Indices of the state dimensions the policy's state jitter moves."""
+        return np.asarray(self.jitter_dims or range(self.state_dim), dtype=np.int64)
 
     @property
     def low(self) -> np.ndarray:

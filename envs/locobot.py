@@ -46,7 +46,7 @@ import numpy as np
 
 from envs.base import EnvSpec, GoalEnv
 from envs.mujoco_render import SceneRenderer
-from envs.occupancy import GeodesicDistance, OccupancyGrid, inflate_boxes
+from envs.occupancy import GeodesicDistance, OccupancyGrid, circle_box_depth, inflate_boxes
 
 XML_PATH = Path(__file__).with_name("locobot.xml")
 ARENA_LOW = (-3.0, -2.0)
@@ -93,6 +93,8 @@ LOCOBOT_SPEC = EnvSpec(
     # at 23k / 21k / 23k and stay at or above 0.93 / 0.94 / 0.86 to 54k (100 episodes), where
     # 0.995 dipped to 0.77 on seed 0 (bench/RESULTS.md, "A slower average for the acting policy")
     ema_decay=0.999,
+    # the policy's state jitter (when on: ``policy.state_jitter``) turns the heading alone
+    jitter_dims=(2,),
     forward_goal=(-2.25, 1.25, 0.5),
     backward_goal=(2.0, -1.0, 0.0),
     action_names=ACTION_NAMES,
@@ -145,8 +147,76 @@ def _geodesic_for(boxes: np.ndarray) -> GeodesicDistance:
     return _GEODESICS[key]
 
 
+_LAYOUT: list[np.ndarray] = []
+
+
+def layout_boxes() -> np.ndarray:
+    """The obstacle footprints of ``locobot.xml`` (:func:`obstacle_boxes`), read once per process."""
+    if not _LAYOUT:
+        _LAYOUT.append(obstacle_boxes(mujoco.MjModel.from_xml_path(str(XML_PATH))))
+    return _LAYOUT[0]
+
+
+def disc_hits(xy: np.ndarray, boxes: np.ndarray | None = None) -> np.ndarray:
+    """Whether the robot's footprint (a disc of ROBOT_RADIUS) centred at each ``xy`` (..., 2)
+    overlaps an obstacle: the plane's view of the contact ``LocobotEnv`` asks MuJoCo for
+    (its base is an upright cylinder, the obstacles upright boxes)."""
+    return circle_box_depth(xy, ROBOT_RADIUS, layout_boxes() if boxes is None else boxes) > 0.0
+
+
+def forward_points(states: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """(n, k, 2): the centre of each state's robot after driving each of ``distances`` (k)
+    along its heading."""
+    states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+    heading = np.pi * states[:, 2]
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    return states[:, None, :2] + direction[:, None, :] * np.asarray(distances, dtype=np.float64)[None, :, None]
+
+
+def forward_is_full(states: np.ndarray) -> np.ndarray:
+    """Whether ``forward`` from each state drives its whole FORWARD_STEP: the robot starts
+    free and none of the sweep's sub-step poses (``LocobotEnv._sweep_forward``'s) touches
+    an obstacle."""
+    n_sub = int(np.ceil(FORWARD_STEP / SWEEP_STEP))
+    ts = FORWARD_STEP * np.arange(0, n_sub + 1) / n_sub
+    return ~disc_hits(forward_points(states, ts)).any(axis=1)
+
+
+def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Whether each move leaves the robot where it is, to the sweep's contact tolerance: the
+    no-op, and ``forward`` from a free pose facing an obstacle within CONTACT_TOLERANCE (the
+    turns always turn)."""
+    states, actions = np.atleast_2d(states), np.asarray(actions, dtype=np.int64)
+    ahead = forward_points(states, np.array([0.0, CONTACT_TOLERANCE]))
+    hits = disc_hits(ahead)
+    blocked_forward = ~hits[:, 0] & hits[:, 1]
+    return (actions == NOOP) | ((actions == FORWARD) & blocked_forward)
+
+
+def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
+    """Whether each stored move means the same from its jittered state (a turned heading, or
+    a moved place): the turns and the no-op do what they did; a ``forward`` is kept where it
+    drives its whole step from both (from the jittered heading it may run into a wall the
+    stored one passed, or stop short elsewhere)."""
+    actions = np.asarray(actions, dtype=np.int64)
+    keep = actions != FORWARD
+    rows = np.flatnonzero(~keep)
+    if len(rows):
+        states, jittered = np.atleast_2d(states), np.atleast_2d(jittered)
+        keep[rows] = forward_is_full(states[rows]) & forward_is_full(jittered[rows])
+    return keep
+
+
 class LocobotEnv(GoalEnv):
     spec_ = LOCOBOT_SPEC
+
+    @staticmethod
+    def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
+        return jitter_keeps(states, actions, jittered)  # the module's function (GoalEnv.jitter_keeps)
+
+    @staticmethod
+    def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return goes_nowhere(states, actions)  # (GoalEnv.goes_nowhere)
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__(render_mode=render_mode)

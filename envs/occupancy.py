@@ -30,6 +30,16 @@ _NEIGHBOURS = (
 )
 
 
+def circle_box_depth(centres: np.ndarray, radius: float, boxes: np.ndarray) -> np.ndarray:
+    """Penetration depth (>0 when overlapping) of discs (..., 2) into the nearest of
+    the boxes (cx, cy, hx, hy)."""
+    c = np.asarray(centres, dtype=np.float64)[..., None, :]
+    q = np.abs(c - boxes[:, :2]) - boxes[:, 2:]
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    inside = np.minimum(np.max(q, axis=-1), 0.0)
+    return np.max(radius - (outside + inside), axis=-1)
+
+
 def inflate_boxes(boxes: np.ndarray, margin: float) -> np.ndarray:
     """Boxes as rows (cx, cy, hx, hy) grown by ``margin`` on every side."""
     out = np.asarray(boxes, dtype=np.float64).copy()

@@ -54,7 +54,7 @@ import numpy as np
 
 from envs.base import EnvSpec, GoalEnv, move_meanings
 from envs.mujoco_render import SceneRenderer
-from envs.occupancy import GeodesicDistance, OccupancyGrid, inflate_boxes
+from envs.occupancy import GeodesicDistance, OccupancyGrid, circle_box_depth, inflate_boxes
 
 XML_PATH = Path(__file__).with_name("pusher.xml")
 HAND_LOW = np.array([-0.3, 0.45])
@@ -103,16 +103,6 @@ PUSHER_SPEC = EnvSpec(
                         "push the puck back to its start (-0.15, 0.5)"),
 )
 RESET_STATE = np.array([-0.15, 0.45, -0.15, 0.55])
-
-
-def circle_box_depth(centres: np.ndarray, radius: float, boxes: np.ndarray) -> np.ndarray:
-    """Penetration depth (>0 when overlapping) of discs (..., 2) into the nearest of
-    the boxes (cx, cy, hx, hy)."""
-    c = np.asarray(centres, dtype=np.float64)[..., None, :]
-    q = np.abs(c - boxes[:, :2]) - boxes[:, 2:]
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-    inside = np.minimum(np.max(q, axis=-1), 0.0)
-    return np.max(radius - (outside + inside), axis=-1)
 
 
 def pusher_oracle(states: np.ndarray, goals: np.ndarray, puck_paths: GeodesicDistance | None = None) -> np.ndarray:

@@ -132,7 +132,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                  jitter_keeps: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
                  goes_nowhere: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
                  slid_moves: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 goal_index: np.ndarray | None = None) -> dict[str, float]:
+                 goal_index: np.ndarray | None = None,
+                 jitter_index: np.ndarray | None = None) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
     ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
@@ -144,7 +145,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     on the last batches and, with blocked steps, the mean probability the policy gave
     the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
     (the moving average with ``ema``) on up to 512 of them, whatever the weight. With
-    ``config.state_jitter`` > 0 and ``jitter_keeps`` (states, actions, jittered states ->
+    ``config.state_jitter`` > 0 the relabelled states are moved by uniform noise on the
+    dimensions ``jitter_index`` names (all when None); with ``jitter_keeps`` (states, actions, jittered states ->
     bool mask), a jittered state the mask refuses is trained at its stored state
     (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
     bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
@@ -164,6 +166,10 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     if config.blocked_weight is None:  # the env's, resolved by the caller (tasks.train); here: 1
         config = replace(config, blocked_weight=1.0)
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
+    still = None  # the state dimensions the jitter leaves alone (None: it moves them all)
+    if jitter_index is not None:
+        still = np.ones(states.shape[1], dtype=bool)
+        still[np.asarray(jitter_index, dtype=np.int64)] = False
     erased, kept, nowhere_share, slid_share, reached = [], [], [], [], []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
                    and config.blocked_weight > 0)
@@ -194,6 +200,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         extra = []  # (states, goals, actions) of moves that go nowhere from a jittered state
         if jitter > 0:
             noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
+            if still is not None:
+                noise[:, still] = 0.0
             if jitter_keeps is not None:
                 stored_s, stored_a = states[t1], actions[t1]
                 moved_to = stored_s + noise

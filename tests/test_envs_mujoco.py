@@ -11,7 +11,8 @@ from gymnasium.utils.env_checker import check_env
 
 from envs import available_envs, env_spec, make_env
 from envs.kitchen import EE_HIGH, JOINT_RANGE, START_EE, KitchenEnv, hook_point, kitchen_oracle
-from envs.locobot import FORWARD, NOOP, ROTATE_CCW, ROTATE_CW, ROBOT_RADIUS, LocobotEnv, wrap_theta
+from envs.locobot import (FORWARD, FORWARD_STEP, NOOP, ROTATE_CCW, ROTATE_CW, ROBOT_RADIUS, LocobotEnv, forward_is_full,
+                          goes_nowhere, jitter_keeps, wrap_theta)
 from envs.occupancy import OccupancyGrid, distance_field, inflate_boxes, segments_hit_boxes
 from envs.pusher import PusherEnv, pusher_oracle
 
@@ -177,6 +178,49 @@ def test_locobot_stops_at_furniture_and_walls(envs):
     for _ in range(5):
         env.step(FORWARD)
     assert 3.0 - ROBOT_RADIUS - 1e-3 <= env.state[0] <= 3.0 - ROBOT_RADIUS
+
+
+def test_locobot_geometric_model_agrees_with_the_mujoco_sweep(envs):
+    """The policy's jitter checks model LoCoBot's contacts in the plane (a disc against the
+    obstacle boxes, no MuJoCo call): from 400 free poses at any heading, whether forward drives
+    its whole step, and, once it has driven into contact, whether it goes nowhere, read the
+    same as the env's own sweep (measured: 3,000 of 3,000 and 2,999 of 3,000)."""
+    env = envs["locobot"]
+    rng = np.random.default_rng(1)
+    starts = env.sample_free_states(rng, 400)
+    starts[:, 2] = rng.uniform(-1.0, 1.0, len(starts))
+    full, at_contact, stays = [], [], []
+    for s in starts:
+        env.reset(options={"state": s})
+        env.step(FORWARD)
+        full.append(abs(np.linalg.norm(env.state[:2] - s[:2]) - FORWARD_STEP) < 1e-9)
+        at_contact.append(env.state.copy())
+        env.step(FORWARD)
+        stays.append(np.linalg.norm(env.state[:2] - at_contact[-1][:2]) < 1e-3)
+    full, stays = np.array(full), np.array(stays)
+    assert 0.5 < full.mean() < 0.95  # both kinds of pose are there
+    np.testing.assert_array_equal(forward_is_full(starts), full)
+    modelled = goes_nowhere(np.array(at_contact), np.full(len(at_contact), FORWARD))
+    assert stays.sum() >= 40 and (modelled == stays).mean() >= 0.99
+    # the no-op goes nowhere, the turns always turn
+    assert goes_nowhere(starts[:3], np.array([NOOP, ROTATE_CW, ROTATE_CCW])).tolist() == [True, False, False]
+
+
+def test_locobot_jittered_heading_keeps_a_forward_only_where_it_still_drives_its_step(envs):
+    """1 cm from the east wall's inner face (x = 3) facing +y, forward drives its whole step
+    along the wall; the same pose turned 15 degrees towards the wall runs into it: that
+    forward is refused (turned away from it, kept), and the turns and the no-op are kept
+    whatever the heading. The env's own step says the same."""
+    env = envs["locobot"]
+    x = 3.0 - ROBOT_RADIUS - 0.01
+    stored = np.array([[x, -1.0, 0.5]] * 6)
+    turned = stored + np.array([0.0, 0.0, 1.0]) * np.array([-1, 1, -1, -1, 1, -1])[:, None] / 12.0
+    actions = np.array([FORWARD, FORWARD, ROTATE_CW, ROTATE_CCW, NOOP, NOOP])
+    assert jitter_keeps(stored, actions, turned).tolist() == [False, True, True, True, True, True]
+    for pose, whole in ((stored[0], True), (turned[0], False), (turned[1], True)):
+        env.reset(options={"state": pose})
+        env.step(FORWARD)
+        assert bool(abs(np.linalg.norm(env.state[:2] - pose[:2]) - FORWARD_STEP) < 1e-9) == whole
 
 
 def test_locobot_random_walk_never_enters_furniture(envs):

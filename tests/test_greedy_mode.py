@@ -242,6 +242,43 @@ def test_policy_training_trains_refused_jitter_at_the_stored_state():
     assert all(np.abs(j - s).max() <= 0.05 for s, j in seen)
 
 
+@pytest.mark.parametrize("jitter_index", [None, np.array([2])])
+def test_the_jitter_moves_only_the_dimensions_it_is_given(jitter_index):
+    """LoCoBot's jitter turns the heading alone (``EnvSpec.jitter_dims``): the check sees
+    jittered states whose place is the stored one, each heading within the jitter; without
+    an index every dimension moves."""
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-0.5, 0.5, (300, 3))
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(16,), fourier_scale=4), updates_per_round=5, batch_size=32,
+                       state_jitter=1.0 / 12.0, blocked_weight=0.0, erase_loops=False)
+    seen = []
+
+    def record(s, a, j):
+        seen.append(j - s)
+        return np.ones(len(s), dtype=bool)
+
+    policy = GoalPolicy((-1, -1, -1), (1, 1, 1), 4, cfg, seed=0, periodic_dims=(2,))
+    train_policy(policy, torch.optim.Adam(policy.parameters()), states, rng.integers(0, 4, 300), states + 0.01,
+                 np.zeros(300, dtype=np.int64), cfg, np.random.default_rng(1), jitter_keeps=record,
+                 jitter_index=jitter_index)
+    moved = np.abs(np.concatenate(seen))
+    assert len(seen) == 5 and moved.max() <= 1.0 / 12.0
+    still = (moved == 0).all(axis=0)
+    assert still.tolist() == ([False, False, False] if jitter_index is None else [True, True, False])
+
+
+def test_env_spec_jitter_dims_are_checked_and_locobot_turns_the_heading_alone():
+    from envs import env_spec
+    from envs.base import EnvSpec
+
+    assert env_spec("locobot").jitter_index.tolist() == [2]
+    assert env_spec("four_rooms").jitter_index.tolist() == [0, 1]
+    with pytest.raises(ValueError, match=r"jitter_dims \(3,\) must index the 2 state dims"):
+        EnvSpec(name="x", state_low=(0, 0), state_high=(1, 1), n_actions=2, episode_length=5, eval_horizon=15,
+                success_threshold=0.1, stop_threshold=0.1, density_bins=(2, 2), forward_goal=(1, 1),
+                backward_goal=(0, 0), jitter_dims=(3,))
+
+
 def _walk_west_through_the_corner():
     """A stream along the row y = -0.40 from x = 0.30 to -0.20, W every step: on the grid it
     passes exactly through the lower corner of the door in the wall x = 0 (a hair below
