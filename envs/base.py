@@ -103,6 +103,7 @@ class EnvSpec:
     label_queries: str = "random"
     state_jitter: float = 0.0
     jitter_dims: tuple[int, ...] = field(default=())
+    jitter_with: tuple[int, ...] = field(default=())
     ema_decay: float = 0.995
     blocked_weight: float = 1.0
     goal_when_reachable: bool = False
@@ -125,6 +126,9 @@ class EnvSpec:
             raise ValueError(f"EnvSpec {self.name!r}: goal_dims {self.goal_dims} must index the {d} state dims")
         if any(not 0 <= i < d for i in self.jitter_dims):
             raise ValueError(f"EnvSpec {self.name!r}: jitter_dims {self.jitter_dims} must index the {d} state dims")
+        if self.jitter_with and (len(self.jitter_with) != d or any(not 0 <= i < d for i in self.jitter_with)):
+            raise ValueError(f"EnvSpec {self.name!r}: jitter_with {self.jitter_with} must name one of the {d} state "
+                             f"dims for each of them (or be empty)")
         if self.n_actions < 2:
             raise ValueError(f"EnvSpec {self.name!r}: n_actions must be >= 2, got {self.n_actions}")
         for label, value, n in (("state_names", self.state_names, d), ("state_units", self.state_units, d),
@@ -181,6 +185,11 @@ class EnvSpec:
     def jitter_index(self) -> np.ndarray:
         """Indices of the state dimensions the policy's state jitter moves."""
         return np.asarray(self.jitter_dims or range(self.state_dim), dtype=np.int64)
+
+    @property
+    def jitter_source(self) -> np.ndarray:
+        """For each state dimension, the one whose jitter it takes (``jitter_with``; itself by default)."""
+        return np.asarray(self.jitter_with or range(self.state_dim), dtype=np.int64)
 
     @property
     def low(self) -> np.ndarray:

@@ -93,6 +93,8 @@ PUSHER_SPEC = EnvSpec(
     density_bins=(5, 5, 5, 5),
     oracles=ORACLES,
     goal_dims=(2, 3),
+    # the policy's state jitter (when on: ``policy.state_jitter``) moves hand and puck together
+    jitter_with=(0, 1, 0, 1),
     forward_goal=(0.16, 0.68, 0.18, 0.68),
     backward_goal=(-0.15, 0.52, -0.15, 0.5),
     action_names=ACTION_NAMES,

@@ -133,7 +133,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                  goes_nowhere: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
                  slid_moves: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
                  goal_index: np.ndarray | None = None,
-                 jitter_index: np.ndarray | None = None) -> dict[str, float]:
+                 jitter_index: np.ndarray | None = None,
+                 jitter_source: np.ndarray | None = None) -> dict[str, float]:
     """``config.updates_per_round`` steps of cross-entropy on hindsight-relabelled
     batches (and, with ``ema``, the moving average updated after each step). When
     ``teleop`` marks demonstration rows, ``config.demo_fraction`` of each batch starts
@@ -146,7 +147,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
     (the moving average with ``ema``) on up to 512 of them, whatever the weight. With
     ``config.state_jitter`` > 0 the relabelled states are moved by uniform noise on the
-    dimensions ``jitter_index`` names (all when None); with ``jitter_keeps`` (states, actions, jittered states ->
+    dimensions ``jitter_index`` names (all when None), dimension i by the noise of dimension
+    ``jitter_source[i]`` (its own when None); with ``jitter_keeps`` (states, actions, jittered states ->
     bool mask), a jittered state the mask refuses is trained at its stored state
     (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
     bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
@@ -200,6 +202,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         extra = []  # (states, goals, actions) of moves that go nowhere from a jittered state
         if jitter > 0:
             noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
+            if jitter_source is not None:
+                noise = noise[:, np.asarray(jitter_source, dtype=np.int64)]
             if still is not None:
                 noise[:, still] = 0.0
             if jitter_keeps is not None:

@@ -88,7 +88,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
                             blocked_weight=c.policy_blocked_weight(spec.blocked_weight))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
-                         goal_index=spec.goal_index, jitter_index=spec.jitter_index, **jitter_hooks(c))
+                         goal_index=spec.goal_index, jitter_index=spec.jitter_index,
+                         jitter_source=spec.jitter_source, **jitter_hooks(c))
     metrics["policy_ema_decay"] = float(ema_decay)  # the decay the acting average was updated with
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))

@@ -267,12 +267,39 @@ def test_the_jitter_moves_only_the_dimensions_it_is_given(jitter_index):
     assert still.tolist() == ([False, False, False] if jitter_index is None else [True, True, False])
 
 
+def test_tied_dimensions_move_by_the_same_jitter():
+    """The pusher's puck moves by the hand's jitter (``EnvSpec.jitter_with``), so a jittered
+    state keeps the finger's place against the puck."""
+    from envs import env_spec
+
+    source = env_spec("pusher").jitter_source
+    assert source.tolist() == [0, 1, 0, 1]
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-0.3, 0.3, (200, 4))
+    cfg = PolicyConfig(network=NetworkConfig(hidden=(16,), fourier_scale=4), updates_per_round=4, batch_size=32,
+                       state_jitter=0.01, blocked_weight=0.0, erase_loops=False)
+    seen = []
+
+    def record(s, a, j):
+        seen.append(j - s)
+        return np.ones(len(s), dtype=bool)
+
+    policy = GoalPolicy((-1,) * 4, (1,) * 4, 9, cfg, seed=0)
+    train_policy(policy, torch.optim.Adam(policy.parameters()), states, rng.integers(0, 9, 200), states + 0.01,
+                 np.zeros(200, dtype=np.int64), cfg, np.random.default_rng(1), jitter_keeps=record,
+                 jitter_source=source)
+    moved = np.concatenate(seen)
+    np.testing.assert_allclose(moved[:, 2:], moved[:, :2], atol=1e-12)
+    assert np.abs(moved).max() <= 0.01 + 1e-12 and np.abs(moved[:, 0] - moved[:, 1]).max() > 0.005
+
+
 def test_env_spec_jitter_dims_are_checked_and_locobot_turns_the_heading_alone():
     from envs import env_spec
     from envs.base import EnvSpec
 
     assert env_spec("locobot").jitter_index.tolist() == [2]
     assert env_spec("four_rooms").jitter_index.tolist() == [0, 1]
+    assert env_spec("four_rooms").jitter_source.tolist() == [0, 1]
     with pytest.raises(ValueError, match=r"jitter_dims \(3,\) must index the 2 state dims"):
         EnvSpec(name="x", state_low=(0, 0), state_high=(1, 1), n_actions=2, episode_length=5, eval_horizon=15,
                 success_threshold=0.1, stop_threshold=0.1, density_bins=(2, 2), forward_goal=(1, 1),
