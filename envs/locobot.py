@@ -210,13 +210,9 @@ def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) 
 class LocobotEnv(GoalEnv):
     spec_ = LOCOBOT_SPEC
 
-    @staticmethod
-    def jitter_keeps(states: np.ndarray, actions: np.ndarray, jittered: np.ndarray) -> np.ndarray:
-        return jitter_keeps(states, actions, jittered)  # the module's function (GoalEnv.jitter_keeps)
-
-    @staticmethod
-    def goes_nowhere(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return goes_nowhere(states, actions)  # (GoalEnv.goes_nowhere)
+    # the policy's jitter checks (GoalEnv.jitter_keeps, GoalEnv.goes_nowhere): the module's functions
+    jitter_keeps = staticmethod(jitter_keeps)
+    goes_nowhere = staticmethod(goes_nowhere)
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__(render_mode=render_mode)

@@ -113,7 +113,8 @@ class PolicyConfig:
     (bench/RESULTS.md, "Block Pusher: pairs that move the puck").
     state_jitter: each relabelled pair's state is moved by uniform noise of +-state_jitter
     (state units, on the env's ``jitter_dims``: every dimension but on LoCoBot, where it
-    turns the heading alone) before the policy sees it, the action kept: on a grid
+    turns the heading alone; the pusher's puck moves by the hand's, ``jitter_with``)
+    before the policy sees it, the action kept: on a grid
     world the stored states all lie on the grid of one step, and a reset-free LoCoBot
     turns in exact 30-degree steps from the one heading it started at, while evaluation
     starts from rho_0's noise off them (0: off; None, the default: the env's

@@ -147,9 +147,9 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     the blocked moves (when trained on) and ``blocked_mode_rate`` of the acting policy
     (the moving average with ``ema``) on up to 512 of them, whatever the weight. With
     ``config.state_jitter`` > 0 the relabelled states are moved by uniform noise on the
-    dimensions ``jitter_index`` names (all when None), dimension i by the noise of dimension
-    ``jitter_source[i]`` (its own when None); with ``jitter_keeps`` (states, actions, jittered states ->
-    bool mask), a jittered state the mask refuses is trained at its stored state
+    dimensions ``jitter_index`` names (all when None), dimension i by the noise of
+    dimension ``jitter_source[i]`` (its own when None); with ``jitter_keeps`` (states,
+    actions, jittered states -> bool mask), a jittered state the mask refuses is trained at its stored state
     (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
     bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
     goes nowhere also enters the blocked-move term, with the pair's goal
