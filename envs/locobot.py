@@ -157,11 +157,11 @@ def layout_boxes() -> np.ndarray:
     return _LAYOUT[0]
 
 
-def disc_hits(xy: np.ndarray, boxes: np.ndarray | None = None) -> np.ndarray:
+def disc_hits(xy: np.ndarray) -> np.ndarray:
     """Whether the robot's footprint (a disc of ROBOT_RADIUS) centred at each ``xy`` (..., 2)
     overlaps an obstacle: the plane's view of the contact ``LocobotEnv`` asks MuJoCo for
     (its base is an upright cylinder, the obstacles upright boxes)."""
-    return circle_box_depth(xy, ROBOT_RADIUS, layout_boxes() if boxes is None else boxes) > 0.0
+    return circle_box_depth(xy, ROBOT_RADIUS, layout_boxes()) > 0.0
 
 
 def forward_points(states: np.ndarray, distances: np.ndarray) -> np.ndarray:

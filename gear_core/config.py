@@ -114,11 +114,11 @@ class PolicyConfig:
     state_jitter: each relabelled pair's state is moved by uniform noise of +-state_jitter
     (state units, on the env's ``jitter_dims``: every dimension but on LoCoBot, where it
     turns the heading alone; the pusher's puck moves by the hand's, ``jitter_with``)
-    before the policy sees it, the action kept: on a grid
-    world the stored states all lie on the grid of one step, and a reset-free LoCoBot
-    turns in exact 30-degree steps from the one heading it started at, while evaluation
-    starts from rho_0's noise off them (0: off; None, the default: the env's
-    ``state_jitter``, 0.05 on Four Rooms and 0 elsewhere).
+    before the policy sees it, the action kept: on a grid world the stored states all lie
+    on the grid of one step, and a reset-free LoCoBot turns in exact 30-degree steps from
+    the one heading it started at, while evaluation starts from rho_0's noise off them
+    (0: off; None, the default: the env's ``state_jitter``, 0.05 on Four Rooms and 0
+    elsewhere).
     jitter_checked: a jittered state is trained on only where the env's check
     (``GoalEnv.jitter_keeps``) says the stored move means the same from it (on Four
     Rooms: no wall in between, the same displacement); the others train at the stored

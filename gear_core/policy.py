@@ -149,8 +149,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     ``config.state_jitter`` > 0 the relabelled states are moved by uniform noise on the
     dimensions ``jitter_index`` names (all when None), dimension i by the noise of
     dimension ``jitter_source[i]`` (its own when None); with ``jitter_keeps`` (states,
-    actions, jittered states -> bool mask), a jittered state the mask refuses is trained at its stored state
-    (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
+    actions, jittered states -> bool mask), a jittered state the mask refuses is trained
+    at its stored state (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
     bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
     goes nowhere also enters the blocked-move term, with the pair's goal
     (``policy_jitter_nowhere``: their share of the batch); with ``slid_moves`` (states,
@@ -168,9 +168,15 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     if config.blocked_weight is None:  # the env's, resolved by the caller (tasks.train); here: 1
         config = replace(config, blocked_weight=1.0)
     revisits = next_revisits(states, stream_ids) if config.erase_loops else None
-    still = None  # the state dimensions the jitter leaves alone (None: it moves them all)
-    if jitter_index is not None:
-        still = np.ones(states.shape[1], dtype=bool)
+    # the jitter's layout, once a round: dimension i takes the noise of source[i] (None: its
+    # own), and the dimensions ``still`` names are left alone (None: it moves them all)
+    d = states.shape[1]
+    source = None
+    if jitter_source is not None and not np.array_equal(jitter_source, np.arange(d)):
+        source = np.asarray(jitter_source, dtype=np.int64)
+    still = None
+    if jitter_index is not None and len(np.unique(jitter_index)) < d:
+        still = np.ones(d, dtype=bool)
         still[np.asarray(jitter_index, dtype=np.int64)] = False
     erased, kept, nowhere_share, slid_share, reached = [], [], [], [], []
     use_blocked = (blocked_states is not None and blocked_actions is not None and len(blocked_actions) > 0
@@ -202,8 +208,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
         extra = []  # (states, goals, actions) of moves that go nowhere from a jittered state
         if jitter > 0:
             noise = rng.uniform(-jitter, jitter, size=tuple(x.shape))
-            if jitter_source is not None:
-                noise = noise[:, np.asarray(jitter_source, dtype=np.int64)]
+            if source is not None:
+                noise = noise[:, source]
             if still is not None:
                 noise[:, still] = 0.0
             if jitter_keeps is not None:
