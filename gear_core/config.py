@@ -119,6 +119,11 @@ class PolicyConfig:
     the one heading it started at, while evaluation starts from rho_0's noise off them
     (0: off; None, the default: the env's ``state_jitter``, 0.05 on Four Rooms and 0
     elsewhere).
+    jitter_fraction: the share of each batch's pairs whose state is jittered (the rest are
+    trained at their stored states, as with no jitter); 1, the default, jitters them all.
+    Jittered pairs carry the stored action to a state it was not taken from, a noisier label
+    (a turn that faced the goal from the stored heading may overshoot from the turned one),
+    so a share below 1 keeps the stored pairs' exact signal beside the jittered ones'.
     jitter_checked: a jittered state is trained on only where the env's check
     (``GoalEnv.jitter_keeps``) says the stored move means the same from it (on Four
     Rooms: no wall in between, the same displacement); the others train at the stored
@@ -160,6 +165,7 @@ class PolicyConfig:
     erase_loops: bool = True
     relabel_within_episode: bool = False
     state_jitter: float | None = None
+    jitter_fraction: float = 1.0
     jitter_checked: bool = True
     jitter_blocked: bool = True
     jitter_slides: bool = False
@@ -170,6 +176,9 @@ class PolicyConfig:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))
                                                   and math.isfinite(self.state_jitter) and self.state_jitter >= 0.0):
             raise ValueError(f"PolicyConfig.state_jitter must be a finite number >= 0 (state units), got {self.state_jitter!r}")
+        if not (_finite_number(self.jitter_fraction) and 0.0 < self.jitter_fraction <= 1.0):
+            raise ValueError(f"PolicyConfig.jitter_fraction must be a number in (0, 1] (the share of each batch "
+                             f"jittered), got {self.jitter_fraction!r}")
         if self.blocked_weight is not None and not (_finite_number(self.blocked_weight) and self.blocked_weight >= 0.0):
             raise ValueError(f"PolicyConfig.blocked_weight must be a finite number >= 0 or None (the env's), "
                              f"got {self.blocked_weight!r}")

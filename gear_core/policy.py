@@ -148,9 +148,10 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     (the moving average with ``ema``) on up to 512 of them, whatever the weight. With
     ``config.state_jitter`` > 0 the relabelled states are moved by uniform noise on the
     dimensions ``jitter_index`` names (all when None), dimension i by the noise of
-    dimension ``jitter_source[i]`` (its own when None); with ``jitter_keeps`` (states,
+    dimension ``jitter_source[i]`` (its own when None), on ``config.jitter_fraction`` of
+    each batch's pairs (the rest at their stored states); with ``jitter_keeps`` (states,
     actions, jittered states -> bool mask), a jittered state the mask refuses is trained
-    at its stored state (``policy_jitter_kept``: the share kept); with ``goes_nowhere`` (states, actions ->
+    at its stored state (``policy_jitter_kept``: the share of the jittered pairs kept); with ``goes_nowhere`` (states, actions ->
     bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
     goes nowhere also enters the blocked-move term, with the pair's goal
     (``policy_jitter_nowhere``: their share of the batch); with ``slid_moves`` (states,
@@ -212,10 +213,17 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                 noise = noise[:, source]
             if still is not None:
                 noise[:, still] = 0.0
+            if config.jitter_fraction < 1.0:  # drawn only then: a full jitter keeps its stream
+                jittered = rng.random(len(noise)) < config.jitter_fraction
+                noise[~jittered] = 0.0
+            else:
+                jittered = None
             if jitter_keeps is not None:
                 stored_s, stored_a = states[t1], actions[t1]
                 moved_to = stored_s + noise
                 ok = np.asarray(jitter_keeps(stored_s, stored_a, moved_to), dtype=bool)
+                if jittered is not None:
+                    ok |= ~jittered  # a pair left at its stored state is not checked
                 if goes_nowhere is not None and config.blocked_weight > 0 and not ok.all():
                     rows = np.flatnonzero(~ok)
                     rows = rows[np.asarray(goes_nowhere(moved_to[rows], stored_a[rows]), dtype=bool)]
@@ -223,7 +231,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                     if len(rows):
                         rt = torch.as_tensor(rows)
                         extra.append((torch.as_tensor(moved_to[rows], dtype=x.dtype), ns_t[t2_t[rt]], a_t[t1_t[rt]]))
-                kept.append(float(ok.mean()))
+                kept.append(float(ok[jittered].mean()) if jittered is not None and jittered.any() else
+                            float(ok.mean()))
                 if slid_moves is not None and not ok.all():
                     rows = np.flatnonzero(~ok)
                     made = np.asarray(slid_moves(stored_s[rows], stored_a[rows], moved_to[rows]), dtype=np.int64)

@@ -293,6 +293,38 @@ def test_tied_dimensions_move_by_the_same_jitter():
     assert np.abs(moved).max() <= 0.01 + 1e-12 and np.abs(moved[:, 0] - moved[:, 1]).max() > 0.005
 
 
+def test_a_jitter_fraction_leaves_the_rest_of_the_batch_at_its_stored_states():
+    """``policy.jitter_fraction`` 0.25: about a quarter of each batch's states move (on 10
+    batches of 200, the share within 0.05 of it), the others are trained where they were
+    stored, and unchecked."""
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-0.5, 0.5, (400, 2))
+    actions, streams = rng.integers(0, 4, 400), np.zeros(400, dtype=np.int64)
+    base = dict(network=NetworkConfig(hidden=(16,), fourier_scale=4), updates_per_round=10, batch_size=200,
+                state_jitter=0.05, blocked_weight=0.0, erase_loops=False)
+    seen = []
+
+    def record(s, a, j):
+        seen.append(j - s)
+        return np.ones(len(s), dtype=bool)
+
+    def trained(cfg, keeps):
+        policy = GoalPolicy((-1, -1), (1, 1), 4, cfg, seed=0)
+        out = train_policy(policy, torch.optim.Adam(policy.parameters()), states, actions, states + 0.01, streams,
+                           cfg, np.random.default_rng(1), jitter_keeps=keeps)
+        return policy, out
+
+    _, out = trained(PolicyConfig(**base, jitter_fraction=0.25), record)
+    moved = (np.abs(np.concatenate(seen)) > 0).any(axis=1)
+    assert abs(moved.mean() - 0.25) < 0.05 and out["policy_jitter_kept"] == 1.0
+    # the kept share counts the jittered pairs alone: a check refusing every one reads 0, not 0.75
+    _, out = trained(PolicyConfig(**base, jitter_fraction=0.25), lambda s, a, j: np.zeros(len(s), dtype=bool))
+    assert out["policy_jitter_kept"] == 0.0
+    for bad in (0.0, 1.5, float("nan"), "half"):
+        with pytest.raises(ValueError, match=r"jitter_fraction must be a number in \(0, 1\]"):
+            PolicyConfig(jitter_fraction=bad)
+
+
 def test_env_spec_jitter_dims_are_checked_and_locobot_turns_the_heading_alone():
     from envs import env_spec
     from envs.base import EnvSpec
