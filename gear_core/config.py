@@ -124,6 +124,8 @@ class PolicyConfig:
     Jittered pairs carry the stored action to a state it was not taken from, a noisier label
     (a turn that faced the goal from the stored heading may overshoot from the turned one),
     so a share below 1 keeps the stored pairs' exact signal beside the jittered ones'.
+    Measured at 0.5 on LoCoBot's heading: no better than the whole batch (bench/RESULTS.md,
+    "The argmax's failures: headings off the collection's lattice").
     jitter_checked: a jittered state is trained on only where the env's check
     (``GoalEnv.jitter_keeps``) says the stored move means the same from it (on Four
     Rooms: no wall in between, the same displacement); the others train at the stored

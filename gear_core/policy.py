@@ -151,9 +151,10 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
     dimension ``jitter_source[i]`` (its own when None), on ``config.jitter_fraction`` of
     each batch's pairs (the rest at their stored states); with ``jitter_keeps`` (states,
     actions, jittered states -> bool mask), a jittered state the mask refuses is trained
-    at its stored state (``policy_jitter_kept``: the share of the jittered pairs kept); with ``goes_nowhere`` (states, actions ->
-    bool mask) and ``config.blocked_weight`` > 0, a refused one from which the stored move
-    goes nowhere also enters the blocked-move term, with the pair's goal
+    at its stored state (``policy_jitter_kept``: the share of the jittered pairs kept); with
+    ``goes_nowhere`` (states, actions -> bool mask) and ``config.blocked_weight`` > 0, a
+    refused one from which the stored move goes nowhere also enters the blocked-move term,
+    with the pair's goal
     (``policy_jitter_nowhere``: their share of the batch); with ``slid_moves`` (states,
     actions, jittered states -> the action naming the move made from there, -1: none), a
     refused one it names an action for is trained there on that action instead
@@ -231,6 +232,7 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                     if len(rows):
                         rt = torch.as_tensor(rows)
                         extra.append((torch.as_tensor(moved_to[rows], dtype=x.dtype), ns_t[t2_t[rt]], a_t[t1_t[rt]]))
+                # one entry an update (the shares below divide by their count); of the jittered pairs
                 kept.append(float(ok[jittered].mean()) if jittered is not None and jittered.any() else
                             float(ok.mean()))
                 if slid_moves is not None and not ok.all():

@@ -242,6 +242,17 @@ def test_policy_training_trains_refused_jitter_at_the_stored_state():
     assert all(np.abs(j - s).max() <= 0.05 for s, j in seen)
 
 
+def _recording_check():
+    """A jitter check that keeps every jittered state and records how far each moved."""
+    seen = []
+
+    def record(s, a, j):
+        seen.append(j - s)
+        return np.ones(len(s), dtype=bool)
+
+    return seen, record
+
+
 @pytest.mark.parametrize("jitter_index", [None, np.array([2])])
 def test_the_jitter_moves_only_the_dimensions_it_is_given(jitter_index):
     """LoCoBot's jitter turns the heading alone (``EnvSpec.jitter_dims``): the check sees
@@ -251,11 +262,7 @@ def test_the_jitter_moves_only_the_dimensions_it_is_given(jitter_index):
     states = rng.uniform(-0.5, 0.5, (300, 3))
     cfg = PolicyConfig(network=NetworkConfig(hidden=(16,), fourier_scale=4), updates_per_round=5, batch_size=32,
                        state_jitter=1.0 / 12.0, blocked_weight=0.0, erase_loops=False)
-    seen = []
-
-    def record(s, a, j):
-        seen.append(j - s)
-        return np.ones(len(s), dtype=bool)
+    seen, record = _recording_check()
 
     policy = GoalPolicy((-1, -1, -1), (1, 1, 1), 4, cfg, seed=0, periodic_dims=(2,))
     train_policy(policy, torch.optim.Adam(policy.parameters()), states, rng.integers(0, 4, 300), states + 0.01,
@@ -278,11 +285,7 @@ def test_tied_dimensions_move_by_the_same_jitter():
     states = rng.uniform(-0.3, 0.3, (200, 4))
     cfg = PolicyConfig(network=NetworkConfig(hidden=(16,), fourier_scale=4), updates_per_round=4, batch_size=32,
                        state_jitter=0.01, blocked_weight=0.0, erase_loops=False)
-    seen = []
-
-    def record(s, a, j):
-        seen.append(j - s)
-        return np.ones(len(s), dtype=bool)
+    seen, record = _recording_check()
 
     policy = GoalPolicy((-1,) * 4, (1,) * 4, 9, cfg, seed=0)
     train_policy(policy, torch.optim.Adam(policy.parameters()), states, rng.integers(0, 9, 200), states + 0.01,
@@ -302,23 +305,18 @@ def test_a_jitter_fraction_leaves_the_rest_of_the_batch_at_its_stored_states():
     actions, streams = rng.integers(0, 4, 400), np.zeros(400, dtype=np.int64)
     base = dict(network=NetworkConfig(hidden=(16,), fourier_scale=4), updates_per_round=10, batch_size=200,
                 state_jitter=0.05, blocked_weight=0.0, erase_loops=False)
-    seen = []
-
-    def record(s, a, j):
-        seen.append(j - s)
-        return np.ones(len(s), dtype=bool)
+    seen, record = _recording_check()
 
     def trained(cfg, keeps):
         policy = GoalPolicy((-1, -1), (1, 1), 4, cfg, seed=0)
-        out = train_policy(policy, torch.optim.Adam(policy.parameters()), states, actions, states + 0.01, streams,
-                           cfg, np.random.default_rng(1), jitter_keeps=keeps)
-        return policy, out
+        return train_policy(policy, torch.optim.Adam(policy.parameters()), states, actions, states + 0.01, streams,
+                            cfg, np.random.default_rng(1), jitter_keeps=keeps)
 
-    _, out = trained(PolicyConfig(**base, jitter_fraction=0.25), record)
+    out = trained(PolicyConfig(**base, jitter_fraction=0.25), record)
     moved = (np.abs(np.concatenate(seen)) > 0).any(axis=1)
     assert abs(moved.mean() - 0.25) < 0.05 and out["policy_jitter_kept"] == 1.0
     # the kept share counts the jittered pairs alone: a check refusing every one reads 0, not 0.75
-    _, out = trained(PolicyConfig(**base, jitter_fraction=0.25), lambda s, a, j: np.zeros(len(s), dtype=bool))
+    out = trained(PolicyConfig(**base, jitter_fraction=0.25), lambda s, a, j: np.zeros(len(s), dtype=bool))
     assert out["policy_jitter_kept"] == 0.0
     for bad in (0.0, 1.5, float("nan"), "half"):
         with pytest.raises(ValueError, match=r"jitter_fraction must be a number in \(0, 1\]"):
