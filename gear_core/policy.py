@@ -214,11 +214,10 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                 noise = noise[:, source]
             if still is not None:
                 noise[:, still] = 0.0
-            if config.jitter_fraction < 1.0:  # drawn only then: a full jitter keeps its stream
-                jittered = rng.random(len(noise)) < config.jitter_fraction
+            # the pairs jittered (None: all; drawn only below 1, so a full jitter keeps its stream)
+            jittered = rng.random(len(noise)) < config.jitter_fraction if config.jitter_fraction < 1.0 else None
+            if jittered is not None:
                 noise[~jittered] = 0.0
-            else:
-                jittered = None
             if jitter_keeps is not None:
                 stored_s, stored_a = states[t1], actions[t1]
                 moved_to = stored_s + noise
@@ -232,9 +231,8 @@ def train_policy(policy: GoalPolicy, optimizer: torch.optim.Optimizer, states: n
                     if len(rows):
                         rt = torch.as_tensor(rows)
                         extra.append((torch.as_tensor(moved_to[rows], dtype=x.dtype), ns_t[t2_t[rt]], a_t[t1_t[rt]]))
-                # one entry an update (the shares below divide by their count); of the jittered pairs
-                kept.append(float(ok[jittered].mean()) if jittered is not None and jittered.any() else
-                            float(ok.mean()))
+                # the share of the jittered pairs kept, one entry an update (the shares below divide by the count)
+                kept.append(float(ok[jittered].mean() if jittered is not None and jittered.any() else ok.mean()))
                 if slid_moves is not None and not ok.all():
                     rows = np.flatnonzero(~ok)
                     made = np.asarray(slid_moves(stored_s[rows], stored_a[rows], moved_to[rows]), dtype=np.int64)
