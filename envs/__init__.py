@@ -61,6 +61,13 @@ def jitter_checks(name: str, hooks: tuple[str, ...] = JITTER_HOOKS[:3]) -> tuple
     return tuple(getattr(factory, hook, None) for hook in hooks)
 
 
+def env_made_moves(name: str):
+    """Env ``name``'s ``GoalEnv.made_moves`` (states, actions, next_states -> the actions
+    naming the moves made), None where it has none."""
+    _load_builtin()
+    return getattr(_REGISTRY.get(name), "made_moves", None)
+
+
 def has_teleop(name: str) -> bool:
     """Whether env ``name`` has a teleoperation script (demonstrations for a warm start)."""
     _load_builtin()

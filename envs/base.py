@@ -244,6 +244,12 @@ class GoalEnv(gym.Env):
     # pure): for a refused jittered state, the action naming the move the stored one makes
     # from there where it ends near the stored move's end (-1: none); None: no such model
     slid_moves = None
+    # the env's names for the moves stored steps made (``made_moves(states, actions,
+    # next_states) -> int array``, pure): where another action than the stored one names
+    # the displacement a step made (a diagonal that slid along a wall: the straight move),
+    # that action, the stored one elsewhere; used with ``policy.name_made_moves``. None:
+    # no such model
+    made_moves = None
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__()

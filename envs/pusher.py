@@ -124,6 +124,24 @@ def pusher_oracle(states: np.ndarray, goals: np.ndarray, puck_paths: GeodesicDis
 _PUCK_PATHS: dict[bytes, GeodesicDistance] = {}
 
 
+def made_moves(states: np.ndarray, actions: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+    """For each stored step, the action whose finger move (``ACTION_DELTAS``) is the one the
+    step made, where that is another than the stored action: a diagonal beside a wall moves
+    the finger along one axis (``PusherEnv._hand_target``), so the NE that slid up wall 1's
+    face is the N it made. The stored action elsewhere: the move it names, a move clipped at
+    the hand's range (no action names it), and a finger that did not move (never renamed
+    the no-op, which would teach standing still)."""
+    states, next_states = np.atleast_2d(states), np.atleast_2d(next_states)
+    actions = np.asarray(actions, dtype=np.int64).copy()
+    made = next_states[:, 0:2] - states[:, 0:2]
+    gap = np.abs(made[:, None, :] - ACTION_DELTAS[None, 1:, :]).max(axis=2)  # (n, 8): the moving actions
+    best = gap.argmin(axis=1)
+    named = gap[np.arange(len(best)), best] < 1e-6
+    rename = named & (ACTION_DELTAS[actions] != made).any(axis=1)
+    actions[rename] = best[rename] + 1
+    return actions
+
+
 def puck_paths(walls: np.ndarray) -> GeodesicDistance:
     """Shortest-way lengths of the puck's centre over the puck's range round ``walls``
     (rows cx, cy, hx, hy), each grown by the puck's radius less the push's allowed
@@ -233,6 +251,10 @@ class PusherEnv(GoalEnv):
             "puck_to_goal": float(np.linalg.norm(s[2:4] - self._goal[2:4])),
             "finger_to_puck": float(np.linalg.norm(s[2:4] - s[0:2])),
         }
+
+    @staticmethod
+    def made_moves(states: np.ndarray, actions: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        return made_moves(states, actions, next_states)  # (GoalEnv.made_moves)
 
     # ---- teleoperation ------------------------------------------------------------------
     has_teleop = True

@@ -151,7 +151,12 @@ class PolicyConfig:
     default: measured on Four Rooms seeds 0/1/2 (bench/RESULTS.md, "slides trained as the
     move made") the greedy policy did no better (0.76 / 0.36 at 30k on seeds 0 and 1
     against 0.70 / 0.49 without; seed 2 0.26 at 16k against 1.00) and seed 1 reached 0.9
-    sampled at 21k instead of 11k."""
+    sampled at 21k instead of 11k.
+    name_made_moves: each stored step is trained on the action naming the move it made
+    (the env's ``GoalEnv.made_moves``) where that is another than the stored action: a
+    diagonal that slid along a wall is the straight move it made, so the policy is never
+    taught a diagonal where the wall turns it into a straight move. Off by default; an
+    env without ``made_moves`` (all but the pusher) refuses it."""
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     lr: float = 5e-4
@@ -173,6 +178,7 @@ class PolicyConfig:
     jitter_slides: bool = False
     jitter_into_walls: bool = True
     relabel_min_gap: float = 0.0
+    name_made_moves: bool = False
 
     def __post_init__(self) -> None:
         if self.state_jitter is not None and not (isinstance(self.state_jitter, (int, float))

@@ -16,7 +16,7 @@ import torch
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from envs import JITTER_HOOKS, jitter_checks
+from envs import JITTER_HOOKS, env_made_moves, jitter_checks
 from gear_core.parts import reachability_part
 from gear_core.policy import GoalPolicy, split_blocked, train_policy as gcsl_train
 from gear_core.relabel import episode_streams, remove_stationary
@@ -84,12 +84,19 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
     if len(blocked):  # (without blocked steps, keep_blocked off, the buffer is used as it is: no copy a round)
         rows = tuple(a[moved] for a in rows)
     states, actions, next_states, streams, teleop = rows
+    renamed = None
+    if c.policy.name_made_moves:  # each step trained on the move it made (a slid diagonal: the straight one)
+        stored = actions
+        actions = env_made_moves(c.env)(states, actions, next_states)
+        renamed = float(np.mean(actions != stored)) if len(stored) else 0.0
     policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter), ema_decay=ema_decay,
                             blocked_weight=c.policy_blocked_weight(spec.blocked_weight))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
                          goal_index=spec.goal_index, jitter_index=spec.jitter_index,
                          jitter_source=spec.jitter_source, **jitter_hooks(c))
+    if renamed is not None:
+        metrics["policy_moves_renamed"] = renamed  # the share of the relabelled rows trained on another action
     metrics["policy_ema_decay"] = float(ema_decay)  # the decay the acting average was updated with
     metrics["buffer_rows"] = float(len(buf))
     metrics["buffer_blocked_rows"] = float(len(blocked))
