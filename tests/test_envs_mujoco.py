@@ -319,6 +319,31 @@ def test_pusher_push_moves_puck_and_it_stops_when_pushing_stops(envs):
     np.testing.assert_allclose(env.state[:2], [-0.12, 0.5], atol=1e-12)
 
 
+def test_pusher_made_moves_names_the_slid_diagonal_by_the_straight_move_it_made(envs):
+    """Beside wall 1's left face (x -0.125; the finger, radius 0.015, at x -0.15) NE moves
+    the finger up only: the step is named N; a move the action names, a clip at the hand's
+    range and a finger that did not move keep their stored action."""
+    env = envs["pusher"]
+    cases = [  # (start, action, the action made_moves names)
+        ([-0.15, 0.55, 0.2, 0.6], 2, 3),    # NE against the wall: N
+        ([-0.15, 0.55, 0.2, 0.6], 8, 7),    # SE against the wall: S
+        ([-0.2, 0.55, 0.2, 0.6], 2, 2),     # NE in the open: as stored
+        ([-0.295, 0.55, 0.2, 0.6], 5, 5),   # W clipped at x = -0.3 (a 0.005 move no action names)
+        ([-0.15, 0.55, 0.2, 0.6], 1, 1),    # E into the wall: the finger does not move
+    ]
+    states, actions, nexts = [], [], []
+    for start, a, _ in cases:
+        env.reset(options={"state": np.array(start)})
+        states.append(env.state.copy())
+        env.step(a)
+        actions.append(a)
+        nexts.append(env.state.copy())
+    np.testing.assert_allclose(nexts[0][:2], [-0.15, 0.57], atol=1e-12)  # the slide itself
+    named = type(env).made_moves(np.array(states), np.array(actions), np.array(nexts))
+    assert named.tolist() == [want for _, _, want in cases]
+    assert actions == [a for _, a, _ in cases]  # the stored actions are not changed in place
+
+
 def test_pusher_puck_is_not_squeezed_through_a_wall(envs):
     env = envs["pusher"]
     env.reset(options={"state": np.array([-0.24, 0.55, -0.2, 0.55])})
