@@ -74,6 +74,13 @@ def has_teleop(name: str) -> bool:
     return bool(getattr(_REGISTRY.get(name), "has_teleop", False))
 
 
+def takes_disturbances(name: str) -> bool:
+    """Whether env ``name``'s teleoperation script plans again after a move it did not
+    choose (demos with ``demo_noise``)."""
+    _load_builtin()
+    return bool(getattr(_REGISTRY.get(name), "teleop_takes_disturbances", False))
+
+
 def teleop_envs() -> list[str]:
     return [n for n in available_envs() if has_teleop(n)]
 

@@ -250,6 +250,9 @@ class GoalEnv(gym.Env):
     # that action, the stored one elsewhere; used with ``policy.name_made_moves``. None:
     # no such model
     made_moves = None
+    # whether the teleoperation script carries on after a step it did not choose (a random
+    # move in its place: ``RunConfig.demo_noise``), planning again from where the robot is
+    teleop_takes_disturbances = False
 
     def __init__(self, render_mode: str | None = "rgb_array") -> None:
         super().__init__()

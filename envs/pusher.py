@@ -258,6 +258,7 @@ class PusherEnv(GoalEnv):
 
     # ---- teleoperation ------------------------------------------------------------------
     has_teleop = True
+    teleop_takes_disturbances = True  # the operator plans again after a move it did not choose
 
     def teleop_actions(self, direction: int):
         from envs.pusher_teleop import teleop_actions

@@ -18,7 +18,9 @@ Two moves make up the route:
   puck has drifted from the segment's line the finger pushes a little to the drift's
   side, which steers the puck back.
 
-A trajectory ends when the goal's success test holds or after ``max_steps``.
+A trajectory ends when the goal's success test holds or after ``max_steps``. The
+operator plans again from wherever the finger is when it is not where the last move should
+have taken it (the caller stepped another move: a disturbance, ``demonstrate``'s noise).
 """
 
 from __future__ import annotations
@@ -124,8 +126,11 @@ def teleop_actions(env: PusherEnv, direction: int, max_steps: int = 225) -> Iter
                         return
                     path = [action]
                 for a in path:
+                    expected = env._hand_target(env.state[:2], ACTION_DELTAS[a])
                     yield a
                     steps += 1
+                    if not np.allclose(env.state[:2], expected):  # the caller stepped another move
+                        break  # (a disturbance, ``demonstrate``'s noise): plan again from here
                 continue
             yield action
             steps += 1

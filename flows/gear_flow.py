@@ -78,7 +78,7 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     """A RunConfig from flow parameters; ``overrides`` sets any other field, at any
     depth, with a dotted key (``{"policy.updates_per_round": 100}``,
     ``{"policy.network.hidden": [64, 64]}``), typed (``flows.overrides``)."""
-    from envs import available_envs, env_made_moves, env_spec, has_teleop, teleop_envs
+    from envs import available_envs, env_made_moves, env_spec, has_teleop, takes_disturbances, teleop_envs
 
     if env not in available_envs():
         raise ValueError(f"unknown env {env!r}; accepted: {', '.join(available_envs())}")
@@ -93,6 +93,10 @@ def build_config(env: str, method: str, labeler: str, steps: int, seed: int, ove
     if config.demos and not has_teleop(env):
         raise ValueError(f"demos={config.demos}: env {env!r} has no teleoperation script; "
                          f"envs that take demos: {', '.join(teleop_envs()) or 'none'}")
+    if config.demo_noise and not (config.demos and takes_disturbances(env)):
+        raise ValueError(f"demo_noise={config.demo_noise} needs demos > 0 on an env whose teleoperation script "
+                         f"plans again after a disturbance; envs that take it: "
+                         f"{', '.join(n for n in teleop_envs() if takes_disturbances(n)) or 'none'}")
     if config.policy.name_made_moves and env_made_moves(env) is None:
         raise ValueError(f"policy.name_made_moves=true: env {env!r} has no model of the moves its steps make; "
                          f"envs that take it: {', '.join(n for n in available_envs() if env_made_moves(n)) or 'none'}")

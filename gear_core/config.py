@@ -476,6 +476,11 @@ class RunConfig:
     demos: teleoperated trajectories at the start of the warm start, alternating
         forward and backward (GEAR's "a few teleoperated trajectories"); only envs with
         a teleoperation script take them, and each counts in the step budget.
+    demo_noise: the probability that a demo step is a uniformly random action instead
+        of the operator's (stored as random, not as a demo), the operator carrying on
+        from where it left the robot: disturbances while demonstrating (DART), so the
+        demos show the way back to the route from beside it. 0, the default: none; only
+        envs whose script plans again after a disturbance (the pusher) take it.
     labels_per_round: comparisons requested per round (None, the default: the env's, 25 on
         Four Rooms, 40 on LoCoBot and 100 elsewhere; 0 asks none).
     label_schedule: comparisons a round by stretches of rounds, ``"N1xR1,N2xR2,..."``: N1 a
@@ -527,6 +532,7 @@ class RunConfig:
     round_steps: int = 1000
     warmup_steps: int = 1000
     demos: int = 0
+    demo_noise: float = 0.0
     labels_per_round: int | None = None
     label_schedule: str = ""
     max_labels: int | None = None
@@ -568,6 +574,9 @@ class RunConfig:
             raise ValueError(f"round_steps must be > 0 and warmup_steps >= 0, got {self.round_steps}, {self.warmup_steps}")
         if not _whole(self.demos):
             raise ValueError(f"demos (teleoperated warm-start trajectories) must be an integer >= 0, got {self.demos!r}")
+        if not (_finite_number(self.demo_noise) and 0.0 <= self.demo_noise < 1.0):
+            raise ValueError(f"demo_noise (the share of demo steps replaced by a random action) must be a number "
+                             f"in [0, 1), got {self.demo_noise!r}")
         if any(v is not None and v < 0 for v in (self.labels_per_round, self.max_labels)):
             raise ValueError(f"labels_per_round and max_labels must be >= 0, got {self.labels_per_round}, {self.max_labels}")
         if label_stretches(self.label_schedule) and self.labels_per_round is not None:

@@ -192,12 +192,19 @@ def choose_subgoal(strategy: str, state: np.ndarray, goal: np.ndarray, candidate
     return None
 
 
-def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
+def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int, noise: float = 0.0,
+                rng: np.random.Generator | None = None,
                 ) -> tuple[dict[str, np.ndarray], ExplorerCarry, ExplorationStats]:
     """``n_trajectories`` teleoperated trajectories from wherever the env is, each
     towards the goal ``carry`` commands (the goal flips after each), at most
     ``max_steps`` steps in all. Stored like exploration (steps that did not move the
-    robot are dropped), marked ``teleop``."""
+    robot are dropped), marked ``teleop``. With ``noise`` > 0 (and ``rng``), each step is
+    with that probability a uniformly random action instead of the operator's (marked
+    ``random``, not ``teleop``), and the operator carries on from where it left the robot
+    (disturbances during demonstration, as in DART: the demos then show the way back to
+    the route from beside it, not only the route)."""
+    if noise and rng is None:
+        raise ValueError(f"demonstrate: noise={noise} needs an rng (the random moves' stream)")
     spec = env.spec_
     rec = _Recorder(spec.state_dim)
     stats = ExplorationStats()
@@ -212,11 +219,16 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int,
             if steps >= max_steps:
                 break
             s = env.state
+            disturbed = bool(noise) and rng.random() < noise
+            if disturbed:
+                action = int(rng.integers(spec.n_actions))
             _, _, _, _, info = env.step(action)
             rec.add(state=s, action=int(action), next_state=env.state, goal=goal, subgoal=goal,
-                    direction=carry.direction, random=False, teleop=True, episode=carry.episode, step=t,
-                    oracle_distance=info["oracle_distance"], success=info["is_success"])
+                    direction=carry.direction, random=disturbed, teleop=not disturbed, episode=carry.episode,
+                    step=t, oracle_distance=info["oracle_distance"], success=info["is_success"])
             steps += 1
+            if disturbed and info["is_success"]:
+                break  # a disturbance finished the trip: the operator's next move would be its own
         stats.goals_reached += int(env.is_success(env.state, goal))
         carry.direction ^= 1
         carry.episode += 1

@@ -89,7 +89,8 @@ def collect(ctx: RunContext, round_index: int, collector: int = 0, policy_round:
             candidates = buf.next_states[remove_stationary(buf.states, buf.next_states)]
     demo, demo_metrics = None, {}
     if round_index == 0 and c.demos:
-        demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n)
+        demo, carry, demo_stats = demonstrate(env, c.demos, carry, max_steps=n, noise=c.demo_noise,
+                                              rng=np.random.default_rng(ctx.seed_for("demo-noise", 0, collector)))
         n -= demo_stats.steps_taken
         demo_metrics = {"demo_trajectories": float(demo_stats.episodes), "demo_steps": float(demo_stats.steps_taken),
                         "demo_goals_reached": float(demo_stats.goals_reached)}
