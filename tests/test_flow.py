@@ -273,6 +273,10 @@ def test_cli_rejects_bad_input_with_a_clear_message(prefect_harness, tmp_path, c
     assert "demos (teleoperated warm-start trajectories) must be an integer >= 0, got -1" in capsys.readouterr().err
     assert cli_main(["run", "--env", "pusher", "--set", "policy.demo_fraction=0.25", "--data-dir", str(tmp_path)]) == 2
     assert "policy.demo_fraction=0.25 needs demos > 0" in capsys.readouterr().err
+    assert cli_main(["run", "--env", "kitchen", "--set", "demos=4", "--set", "demo_noise=0.2",
+                     "--data-dir", str(tmp_path)]) == 2
+    assert ("demo_noise=0.2 needs demos > 0 on an env whose teleoperation script plans again after a "
+            "disturbance; envs that take it: pusher" in capsys.readouterr().err)
     assert cli_main(["run", "--set", "policy.name_made_moves=true", "--data-dir", str(tmp_path)]) == 2
     assert ("policy.name_made_moves=true: env 'four_rooms' has no model of the moves its steps make; "
             "envs that take it: pusher" in capsys.readouterr().err)

@@ -505,6 +505,28 @@ def test_demonstrate_stores_teleoperated_trajectories_that_alternate_goals():
     assert capped.episodes == 1 and (after.direction, after.episode) == (1, 10)  # the second never started
 
 
+def test_demonstrate_with_noise_disturbs_the_operator_who_still_reaches_each_goal():
+    """demo_noise (DART): a fifth of the steps random moves, stored as random and not as
+    demos; the operator plans again from where each left the finger, so every trip still
+    ends at its goal, only longer."""
+    trips = 6
+    env = make_env("pusher")
+    env.reset(seed=0)
+    plain, _, plain_stats = demonstrate(env, trips, ExplorerCarry(), max_steps=3000)
+    env.reset(seed=0)
+    out, carry, stats = demonstrate(env, trips, ExplorerCarry(), max_steps=3000, noise=0.2,
+                                    rng=np.random.default_rng(1))
+    assert plain_stats.goals_reached == stats.goals_reached == trips and carry.episode == trips
+    random_share = out["random"].mean()
+    assert 0.12 < random_share < 0.28  # 0.2 of the steps taken (the random no-ops are dropped)
+    assert not (out["random"] & out["teleop"]).any() and (out["random"] | out["teleop"]).all()
+    assert stats.steps_taken > plain_stats.steps_taken  # the way back to the route costs steps
+    for e in range(trips):  # each trip ends at its goal
+        assert out["success"][out["episode"] == e][-1]
+    with pytest.raises(ValueError, match="noise=0.2 needs an rng"):
+        demonstrate(env, 1, ExplorerCarry(), max_steps=10, noise=0.2)
+
+
 def test_a_demo_fraction_of_each_batch_starts_at_a_teleoperated_row():
     ends = stream_ends(np.repeat([0, 1], [500, 500]))
     demo = np.arange(490, 510)  # across the stream boundary
