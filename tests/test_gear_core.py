@@ -512,7 +512,7 @@ def test_demonstrate_with_noise_disturbs_the_operator_who_still_reaches_each_goa
     trips = 6
     env = make_env("pusher")
     env.reset(seed=0)
-    plain, _, plain_stats = demonstrate(env, trips, ExplorerCarry(), max_steps=3000)
+    _, _, plain_stats = demonstrate(env, trips, ExplorerCarry(), max_steps=3000)
     env.reset(seed=0)
     out, carry, stats = demonstrate(env, trips, ExplorerCarry(), max_steps=3000, noise=0.2,
                                     rng=np.random.default_rng(1))
