@@ -56,29 +56,31 @@ def jitter_checks(name: str, hooks: tuple[str, ...] = JITTER_HOOKS[:3]) -> tuple
     unknown = [h for h in hooks if h not in JITTER_HOOKS]
     if unknown:
         raise ValueError(f"jitter_checks: unknown hook(s) {unknown!r}, accepted: {', '.join(JITTER_HOOKS)}")
+    return tuple(_class_fact(name, hook) for hook in hooks)
+
+
+def _class_fact(name: str, attribute: str, default=None):
+    """A class-level fact (``GoalEnv`` attribute) of env ``name``'s registered factory,
+    read without building the env; ``default`` where it has none."""
     _load_builtin()
-    factory = _REGISTRY.get(name)
-    return tuple(getattr(factory, hook, None) for hook in hooks)
+    return getattr(_REGISTRY.get(name), attribute, default)
 
 
 def env_made_moves(name: str):
     """Env ``name``'s ``GoalEnv.made_moves`` (states, actions, next_states -> the actions
     naming the moves made), None where it has none."""
-    _load_builtin()
-    return getattr(_REGISTRY.get(name), "made_moves", None)
+    return _class_fact(name, "made_moves")
 
 
 def has_teleop(name: str) -> bool:
     """Whether env ``name`` has a teleoperation script (demonstrations for a warm start)."""
-    _load_builtin()
-    return bool(getattr(_REGISTRY.get(name), "has_teleop", False))
+    return bool(_class_fact(name, "has_teleop", False))
 
 
 def takes_disturbances(name: str) -> bool:
     """Whether env ``name``'s teleoperation script plans again after a move it did not
     choose (demos with ``demo_noise``)."""
-    _load_builtin()
-    return bool(getattr(_REGISTRY.get(name), "teleop_takes_disturbances", False))
+    return bool(_class_fact(name, "teleop_takes_disturbances", False))
 
 
 def teleop_envs() -> list[str]:

@@ -227,8 +227,6 @@ def demonstrate(env, n_trajectories: int, carry: ExplorerCarry, max_steps: int, 
                     direction=carry.direction, random=disturbed, teleop=not disturbed, episode=carry.episode,
                     step=t, oracle_distance=info["oracle_distance"], success=info["is_success"])
             steps += 1
-            if disturbed and info["is_success"]:
-                break  # a disturbance finished the trip: the operator's next move would be its own
         stats.goals_reached += int(env.is_success(env.state, goal))
         carry.direction ^= 1
         carry.episode += 1
