@@ -119,6 +119,9 @@ class PolicyConfig:
     the one heading it started at, while evaluation starts from rho_0's noise off them
     (0: off; None, the default: the env's ``state_jitter``, 0.05 on Four Rooms and 0
     elsewhere).
+    jitter_from_step: the env steps (all collectors together) a run has collected before
+    its rounds train with the state jitter; the rounds before train at the stored states
+    as with no jitter, on the same random stream (0, the default: from the first round).
     jitter_fraction: the share of each batch's pairs whose state is jittered (the rest are
     trained at their stored states, as with no jitter); 1, the default, jitters them all.
     Jittered pairs carry the stored action to a state it was not taken from, a noisier label
@@ -173,6 +176,7 @@ class PolicyConfig:
     relabel_within_episode: bool = False
     state_jitter: float | None = None
     jitter_fraction: float = 1.0
+    jitter_from_step: int = 0
     jitter_checked: bool = True
     jitter_blocked: bool = True
     jitter_slides: bool = False
@@ -187,6 +191,9 @@ class PolicyConfig:
         if not (_finite_number(self.jitter_fraction) and 0.0 < self.jitter_fraction <= 1.0):
             raise ValueError(f"PolicyConfig.jitter_fraction must be a number in (0, 1] (the share of each batch "
                              f"jittered), got {self.jitter_fraction!r}")
+        if not _whole(self.jitter_from_step):
+            raise ValueError(f"PolicyConfig.jitter_from_step must be a whole number of env steps >= 0, "
+                             f"got {self.jitter_from_step!r}")
         if self.blocked_weight is not None and not (_finite_number(self.blocked_weight) and self.blocked_weight >= 0.0):
             raise ValueError(f"PolicyConfig.blocked_weight must be a finite number >= 0 or None (the env's), "
                              f"got {self.blocked_weight!r}")
@@ -626,6 +633,13 @@ class RunConfig:
     def policy_state_jitter(self, env_state_jitter: float) -> float:
         """The policy's state jitter (``policy.state_jitter``; None: the env's)."""
         return env_state_jitter if self.policy.state_jitter is None else self.policy.state_jitter
+
+    def policy_state_jitter_in_round(self, env_state_jitter: float, round_index: int) -> float:
+        """The state jitter round ``round_index`` trains with: none before the run has
+        collected ``policy.jitter_from_step`` env steps, the policy's after."""
+        if self.steps_through_round(round_index) < self.policy.jitter_from_step:
+            return 0.0
+        return self.policy_state_jitter(env_state_jitter)
 
     def exploration_for(self, env_goal_when_reachable: bool) -> "ExplorationConfig":
         """The exploration config with the env's choices filled in where it leaves them

@@ -89,8 +89,8 @@ def train_policy(ctx: RunContext, round_index: int) -> dict:
         stored = actions
         actions = env_made_moves(c.env)(states, actions, next_states)
         renamed = float(np.mean(actions != stored)) if len(stored) else 0.0
-    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter(spec.state_jitter), ema_decay=ema_decay,
-                            blocked_weight=c.policy_blocked_weight(spec.blocked_weight))
+    policy_config = replace(c.policy, state_jitter=c.policy_state_jitter_in_round(spec.state_jitter, round_index),
+                            ema_decay=ema_decay, blocked_weight=c.policy_blocked_weight(spec.blocked_weight))
     metrics = gcsl_train(policy, optimizer, states, actions, next_states, streams, policy_config, rng, ema=ema,
                          teleop=teleop, blocked_states=buf.states[blocked], blocked_actions=buf.actions[blocked],
                          goal_index=spec.goal_index, jitter_index=spec.jitter_index,

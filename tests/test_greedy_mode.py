@@ -323,6 +323,25 @@ def test_a_jitter_fraction_leaves_the_rest_of_the_batch_at_its_stored_states():
             PolicyConfig(jitter_fraction=bad)
 
 
+def test_the_jitter_starts_at_the_round_that_has_collected_jitter_from_step_steps():
+    """``policy.jitter_from_step`` 25,000 on LoCoBot (1,000 warm-up steps, 1,000 a round):
+    rounds 0-23 (1k-24k steps) train unjittered, round 24 (25k) on with the policy's
+    jitter; two collectors reach it two rounds in 12; bad values name what is accepted."""
+    from gear_core.config import RunConfig
+
+    cfg = RunConfig(env="locobot", policy=PolicyConfig(state_jitter=0.08, jitter_from_step=25000))
+    assert [cfg.policy_state_jitter_in_round(0.0, r) for r in (0, 23, 24, 40)] == [0.0, 0.0, 0.08, 0.08]
+    two = RunConfig(env="locobot", collectors=2, policy=PolicyConfig(state_jitter=0.08, jitter_from_step=25000))
+    assert [two.policy_state_jitter_in_round(0.0, r) for r in (11, 12)] == [0.0, 0.08]
+    # left to the env (None) the env's jitter starts at the same round; 0 is from the first round
+    env = RunConfig(env="four_rooms", policy=PolicyConfig(jitter_from_step=3000))
+    assert [env.policy_state_jitter_in_round(0.05, r) for r in (1, 2)] == [0.0, 0.05]
+    assert RunConfig(env="four_rooms").policy_state_jitter_in_round(0.05, 0) == 0.05
+    for bad in (-1, 2.5, True, "25k"):
+        with pytest.raises(ValueError, match="jitter_from_step must be a whole number of env steps >= 0"):
+            PolicyConfig(jitter_from_step=bad)
+
+
 def test_env_spec_jitter_dims_are_checked_and_locobot_turns_the_heading_alone():
     from envs import env_spec
     from envs.base import EnvSpec
