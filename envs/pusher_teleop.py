@@ -18,9 +18,12 @@ Two moves make up the route:
   puck has drifted from the segment's line the finger pushes a little to the drift's
   side, which steers the puck back.
 
-A trajectory ends when the goal's success test holds or after ``max_steps``. The
-operator plans again from wherever the finger is when it is not where the last move should
-have taken it (the caller stepped another move: a disturbance, ``demonstrate``'s noise).
+A segment whose push the finger cannot get behind the puck for (a disturbance left the
+puck on top of a wall, where "behind" lies inside it) is left for the next segment. A
+trajectory ends when the goal's success test holds, after the last segment, or after
+``max_steps``. The operator plans again from wherever the finger is when it is not
+where the last move should have taken it (the caller stepped another move: a
+disturbance, ``demonstrate``'s noise).
 """
 
 from __future__ import annotations
@@ -108,7 +111,7 @@ def teleop_actions(env: PusherEnv, direction: int, max_steps: int = 225) -> Iter
         push = np.zeros(2)
         push[axis] = sign
         action = _push_action(push)
-        stuck = 0  # times in this segment no finger move got closer: after 4 the operator gives up
+        stuck = 0  # times in this segment no finger move got closer: after 4 the operator moves on
         while steps < max_steps:
             s = env.state
             if env.is_success(s, goal) or sign * (s[2 + axis] - target) >= 0:
@@ -122,8 +125,8 @@ def teleop_actions(env: PusherEnv, direction: int, max_steps: int = 225) -> Iter
                 path = _hand_path(env, hand, puck, behind)
                 if not path:
                     stuck += 1
-                    if stuck > 3:
-                        return
+                    if stuck > 3:  # no way behind the puck (a wall in between): on to the next segment
+                        break
                     path = [action]
                 for a in path:
                     expected = env._hand_target(env.state[:2], ACTION_DELTAS[a])

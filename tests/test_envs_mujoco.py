@@ -432,6 +432,18 @@ def test_pusher_teleop_takes_the_puck_around_both_walls_and_back(envs):
         assert env.is_success(env.state, goal), (k, env.state)
 
 
+def test_pusher_teleop_moves_on_when_a_wall_blocks_the_way_behind_the_puck(envs):
+    """The puck left on top of wall 1 (a disturbed demo's state): the first segment's
+    push (up) needs the finger inside the wall, so the operator goes on to the next
+    segment (right, over the wall) and still reaches the task goal, where it used to
+    give up after 12 steps."""
+    env = envs["pusher"]
+    for state in ((-0.1, 0.71, -0.09, 0.67), (-0.06, 0.63, -0.108, 0.67)):
+        env.reset(options={"state": np.array(state), "goal": env.forward_goal})
+        steps = sum(1 for a in env.teleop_actions(0) if env.step(a) is not None)
+        assert env.is_success(env.state, env.forward_goal) and 20 < steps <= env.spec_.eval_horizon, (state, steps)
+
+
 def test_kitchen_teleop_opens_the_door_along_its_arc_and_shuts_it(envs):
     """The Kitchen operator (warm-start demos) hooks the handle and follows it round
     (a straight pull slips off at about -0.28 rad): from each of 5 rho_0 samples to the
