@@ -122,6 +122,8 @@ class PolicyConfig:
     jitter_from_step: the env steps (all collectors together) a run has collected before
     its rounds train with the state jitter; the rounds before train at the stored states
     as with no jitter, on the same random stream (0, the default: from the first round).
+    Measured on LoCoBot from 25k (+-15 degrees): the default's start kept, the argmax
+    within 0.1 of the sampled rate at 54k on 1 of 3 seeds (bench/RESULTS.md).
     jitter_fraction: the share of each batch's pairs whose state is jittered (the rest are
     trained at their stored states, as with no jitter); 1, the default, jitters them all.
     Jittered pairs carry the stored action to a state it was not taken from, a noisier label

@@ -326,7 +326,8 @@ def test_a_jitter_fraction_leaves_the_rest_of_the_batch_at_its_stored_states():
 def test_the_jitter_starts_at_the_round_that_has_collected_jitter_from_step_steps():
     """``policy.jitter_from_step`` 25,000 on LoCoBot (1,000 warm-up steps, 1,000 a round):
     rounds 0-23 (1k-24k steps) train unjittered, round 24 (25k) on with the policy's
-    jitter; two collectors reach it two rounds in 12; bad values name what is accepted."""
+    jitter; with two collectors (2,000 steps a round) from round 12; bad values name what
+    is accepted."""
     from gear_core.config import RunConfig
 
     cfg = RunConfig(env="locobot", policy=PolicyConfig(state_jitter=0.08, jitter_from_step=25000))
