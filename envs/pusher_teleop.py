@@ -18,9 +18,9 @@ Two moves make up the route:
   puck has drifted from the segment's line the finger pushes a little to the drift's
   side, which steers the puck back.
 
-A segment whose push the finger cannot get behind the puck for (a disturbance left the
-puck on top of a wall, where "behind" lies inside it) is left for the next segment. A
-trajectory ends when the goal's success test holds, after the last segment, or after
+When the finger cannot get behind the puck for a segment's push (a disturbance left the
+puck on top of a wall, and "behind" lies inside it), the operator goes on to the next
+segment. A trajectory ends when the goal's success test holds, after the last segment, or after
 ``max_steps``. The operator plans again from wherever the finger is when it is not
 where the last move should have taken it (the caller stepped another move: a
 disturbance, ``demonstrate``'s noise).
